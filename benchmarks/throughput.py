@@ -1,0 +1,130 @@
+"""Engine throughput against the report's loop written directly, in one run.
+
+    python benchmarks/throughput.py [--direct-trajectories 300] [--budget 10000] [--repetitions 20]
+
+Prints a table and a JSON line with direct_train_steps_per_s, engine_train_steps_per_s,
+train_ratio and validation_1000_seconds. Both sides train REINFORCE with the report's
+selected set (sigma 0.0671, gamma 0.9975, f 10) on CartPole-v1, one torch thread each.
+Steps are environment steps that belong to a training episode (masked steps excluded).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from direct_reference import run_direct  # noqa: E402
+
+from pgservice.engine.config import build_config  # noqa: E402
+from pgservice.engine.envs import VectorEnvPool  # noqa: E402
+from pgservice.engine.rollout import play  # noqa: E402
+from pgservice.engine.trainer import Trainer  # noqa: E402
+
+
+class _Keep:
+    """Reporter that keeps the finished actors, to time a validation of a trained policy."""
+
+    def __init__(self) -> None:
+        self.finished: list = []
+
+    def on_update(self, event) -> None:
+        pass
+
+    def on_validation(self, event) -> None:
+        pass
+
+    def on_finish(self, event) -> None:
+        self.finished.append(event)
+
+
+def time_validation(actor: torch.nn.Module, episodes: int = 1000, repeats: int = 3) -> float:
+    pool = VectorEnvPool("CartPole-v1")
+    env = pool.get(episodes)
+    layers = [m for m in actor if isinstance(m, torch.nn.Linear)]
+    ws = [(lay.weight.detach().numpy().T[None].copy(), lay.bias.detach().numpy()[None, None].copy()) for lay in layers]
+
+    def logits(o: np.ndarray) -> np.ndarray:
+        x = o
+        for i, (w, b) in enumerate(ws):
+            x = np.matmul(x, w) + b
+            if i < len(ws) - 1:
+                np.maximum(x, 0.0, out=x)
+        return x
+
+    best = float("inf")
+    for k in range(repeats):
+        started = time.perf_counter()
+        play(env, logits, 1, episodes, np.random.default_rng(k), record=False)
+        best = min(best, time.perf_counter() - started)
+    pool.close()
+    return best
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--direct-trajectories", type=int, default=300)
+    ap.add_argument("--budget", type=int, default=10_000)
+    ap.add_argument("--repetitions", type=int, default=20)
+    ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+
+    direct = run_direct(args.direct_trajectories)
+    direct_rate = direct["steps"] / direct["seconds"]
+
+    config = build_config({"algo": "reinforce", "repetitions": args.repetitions, "budget": args.budget})
+    keep = _Keep()
+    trainer = Trainer(config, keep)
+    started = time.perf_counter()
+    results = trainer.run()
+    wall = time.perf_counter() - started
+    train_seconds = trainer.elapsed - trainer.validation_seconds
+    engine_rate = trainer.train_steps / train_seconds
+    solved = [e for e in keep.finished if e.result.status == "solved"]
+    probe = (solved or keep.finished)[0]
+    validation_seconds = time_validation(probe.actor)
+
+    out = {
+        "direct_train_steps_per_s": round(direct_rate, 1),
+        "engine_train_steps_per_s": round(engine_rate, 1),
+        "train_ratio": round(engine_rate / direct_rate, 2),
+        "validation_1000_seconds": round(validation_seconds, 4),
+        "validation_policy_solved": probe.result.status == "solved",
+        "direct_steps": direct["steps"],
+        "engine_train_steps": trainer.train_steps,
+        "engine_validation_steps": trainer.validation_steps,
+        "engine_wall_seconds": round(wall, 2),
+        "engine_validation_seconds": round(trainer.validation_seconds, 2),
+        "solved": sum(r.status == "solved" for r in results),
+        "repetitions": args.repetitions,
+        "budget": args.budget,
+        "machine": f"{platform.node()} {platform.machine()} {torch.get_num_threads()} torch thread",
+    }
+    rows = [
+        ("direct loop, train steps/s", f"{direct_rate:,.0f}"),
+        ("engine, train steps/s", f"{engine_rate:,.0f}"),
+        ("train_ratio (target >= 200)", f"{out['train_ratio']:.1f}"),
+        ("1000-episode validation, s (target <= 0.5)", f"{validation_seconds:.3f}"),
+        ("engine wall, s", f"{wall:.1f}"),
+        ("solved", f"{out['solved']}/{args.repetitions}"),
+    ]
+    width = max(len(r[0]) for r in rows)
+    for name, value in rows:
+        print(f"{name:<{width}}  {value:>12}")
+    print(json.dumps(out))
+    if args.json:
+        args.json.write_text(json.dumps(out, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,149 @@
+"""Command line: pgservice train | tune | reproduce-ablation | report (typer + rich).
+
+Bad input ends with one line on stderr naming the problem and exit status 2, before any
+work is done or anything is written to MLflow.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+
+from pgservice.engine.config import ConfigError, build_config, train_values_from_file
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Experiment orchestration for policy-gradient RL on Gymnasium (REINFORCE, actor-critic).",
+)
+
+ALGOS = ("reinforce", "actor-critic")
+
+try:  # typer >= 0.20 vendors click; older versions use the click package
+    from typer._click import exceptions as click_exceptions
+except ImportError:  # pragma: no cover
+    from click import exceptions as click_exceptions
+
+
+@app.callback()
+def _root() -> None:
+    """pgservice: train, tune, reproduce-ablation, report."""
+
+
+def _fail(message: str) -> None:
+    raise ConfigError(message)
+
+
+def check_output_path(path: Optional[Path]) -> Optional[Path]:
+    """An --output file must be writable before any work starts."""
+    if path is None:
+        return None
+    path = path.expanduser().resolve()
+    parent = path.parent
+    if path.is_dir():
+        _fail(f"output: {path} is a directory")
+    if not parent.exists():
+        _fail(f"output: directory {parent} does not exist")
+    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
+        _fail(f"output: {path} is not writable")
+    return path
+
+
+def merged_config(config_file: Optional[Path], flags: dict[str, Any]):
+    """defaults < YAML file < flags given on the command line."""
+    values: dict[str, Any] = {}
+    if config_file is not None:
+        values.update(train_values_from_file(config_file))
+    values.update({k: v for k, v in flags.items() if v is not None})
+    source = str(config_file) if config_file is not None else "config"
+    return build_config(values, source=source)
+
+
+@app.command()
+def train(
+    algo: Optional[str] = typer.Option(None, help="reinforce or actor-critic"),
+    bootstrap: Optional[bool] = typer.Option(None, "--bootstrap/--no-bootstrap", help="actor-critic: n-step bootstrapping"),
+    baseline: Optional[bool] = typer.Option(None, "--baseline/--no-baseline", help="actor-critic: baseline subtraction"),
+    sigma: Optional[float] = typer.Option(None, help="exploration noise std (default: the report's set)"),
+    gamma: Optional[float] = typer.Option(None, help="discount factor"),
+    update_every: Optional[int] = typer.Option(None, "--update-every", help="f: trajectories per update"),
+    depth: Optional[int] = typer.Option(None, help="n: bootstrap depth (actor-critic)"),
+    budget: Optional[int] = typer.Option(None, help="training trajectories per repetition [10000]"),
+    repetitions: Optional[int] = typer.Option(None, help="repetitions trained together [5]"),
+    seed: Optional[int] = typer.Option(None, help="seed of the first repetition [0]"),
+    env: Optional[str] = typer.Option(None, help="Gymnasium id [CartPole-v1]"),
+    validation_episodes: Optional[int] = typer.Option(None, "--validation-episodes", help="episodes per validation [1000]"),
+    config: Optional[Path] = typer.Option(None, "--config", help="YAML file (e.g. tune_configs/reinforce.yaml); flags override it"),
+    output: Optional[Path] = typer.Option(None, help="write the summary JSON here"),
+    tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", help="MLflow tracking URI [sqlite under ./mlruns]"),
+    experiment: str = typer.Option("pgservice-train", help="MLflow experiment name"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="live progress display"),
+    log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic as MLflow models"),
+) -> None:
+    """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
+    if algo is not None and algo not in ALGOS:
+        _fail(f"--algo: {algo!r} is not one of {', '.join(ALGOS)}")
+    flags = dict(
+        algo=algo, bootstrap=bootstrap, baseline=baseline, sigma=sigma, gamma=gamma,
+        update_every=update_every, depth=depth, budget=budget, repetitions=repetitions,
+        seed=seed, env=env, validation_episodes=validation_episodes,
+    )
+    cfg = merged_config(config, flags)
+    output = check_output_path(output)
+
+    from pgservice.engine.envs import describe_env
+    from pgservice.tracking.store import check_reachable, resolve_tracking_uri
+
+    env_info = describe_env(cfg.env)
+    uri = resolve_tracking_uri(tracking_uri)
+    check_reachable(uri)
+
+    from pgservice.runner import run_set
+
+    console = Console()
+    summary = run_set(cfg, uri, experiment, env_info=env_info, progress=progress, log_models=log_models,
+                      console=console, command=" ".join(sys.argv))
+    if output is not None:
+        output.write_text(json.dumps(summary, indent=2))
+        console.print(f"summary written to {output}")
+
+
+def main() -> None:
+    """Entry point: one-line errors with exit status 2 for bad input, no tracebacks."""
+    import logging
+
+    logging.getLogger("mlflow").setLevel(logging.WARNING)
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+    command = sys.argv[1] if len(sys.argv) > 1 else ""
+    prefix = f"pgservice {command}".strip()
+    try:
+        app(standalone_mode=False)
+    except ConfigError as err:
+        print(f"{prefix}: error: {err}", file=sys.stderr)
+        sys.exit(2)
+    except click_exceptions.NoArgsIsHelpError:
+        sys.exit(0)
+    except click_exceptions.UsageError as err:
+        message = err.format_message().replace("\n", " ")
+        print(f"{prefix}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+    except (typer.Exit, click_exceptions.ClickException) as err:
+        code = getattr(err, "exit_code", 1)
+        if code:
+            print(f"{prefix}: error: {err}", file=sys.stderr)
+        sys.exit(code)
+    except (typer.Abort, KeyboardInterrupt):
+        print(f"{prefix}: interrupted", file=sys.stderr)
+        sys.exit(130)
+
+
+if __name__ == "__main__":
+    main()

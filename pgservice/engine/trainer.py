@@ -1,0 +1,394 @@
+"""The trainer: all repetitions of one hyperparameter set in one batch, each with its lifecycle.
+
+    trainer = Trainer(config, reporter)
+    results = trainer.run()          # or: while trainer.step(): ...  (checkpoint between steps)
+
+One step is one update of every active repetition: a rollout of f episodes each (one vector
+env), targets and losses over the [R, f, T] record, one Adam step per network, the sigma
+anneal, then each repetition's lifecycle decides (train on, validate as one batch of
+episodes, stop). Finished repetitions leave the batch. The trainer calls a Reporter and
+knows nothing of Ray or MLflow.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Protocol as TypingProtocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from pgservice.engine.config import TrainConfig
+from pgservice.engine.envs import EnvInfo, VectorEnvPool, describe_env
+from pgservice.engine.lifecycle import Decision, Lifecycle, Protocol, State
+from pgservice.engine.losses import actor_loss, critic_loss, log_probs
+from pgservice.engine.policy import BatchedMLP
+from pgservice.engine.returns import actor_weights_and_critic_targets
+from pgservice.engine.rollout import Rollout, play
+
+
+@dataclass
+class RepetitionResult:
+    index: int
+    seed: int
+    status: str  # "solved" | "failed"
+    reason: str | None
+    train_episodes: int
+    validations: list[float]
+    criterion_episodes: int | None
+    wall_seconds: float
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "seed": self.seed,
+            "status": self.status,
+            "reason": self.reason,
+            "train_episodes": self.train_episodes,
+            "validations": self.validations,
+            "criterion_episodes": self.criterion_episodes,
+            "wall_seconds": self.wall_seconds,
+        }
+
+
+@dataclass
+class UpdateEvent:
+    update: int
+    rows: list[int]  # repetition indices that took part, in batch order
+    first_episode: list[int]  # per row: training episode index of returns[i][0]
+    returns: list[list[float]]  # per row: the update's episode returns
+    recent_mean: list[float]
+    states: list[str]
+    sigma: list[float]
+    actor_loss: list[float]
+    critic_loss: list[float] | None
+    steps: int
+
+
+@dataclass
+class ValidationEvent:
+    index: int
+    attempt: int
+    returns: np.ndarray
+    lengths: np.ndarray
+    truncated: np.ndarray
+    mean: float
+    passed: bool
+    train_episodes: int
+
+
+@dataclass
+class FinishEvent:
+    result: RepetitionResult
+    actor: nn.Module
+    critic: nn.Module | None
+
+
+class Reporter(TypingProtocol):
+    def on_update(self, event: UpdateEvent) -> None: ...
+    def on_validation(self, event: ValidationEvent) -> None: ...
+    def on_finish(self, event: FinishEvent) -> None: ...
+
+
+class NullReporter:
+    def on_update(self, event: UpdateEvent) -> None:
+        pass
+
+    def on_validation(self, event: ValidationEvent) -> None:
+        pass
+
+    def on_finish(self, event: FinishEvent) -> None:
+        pass
+
+
+@dataclass
+class FanOutReporter:
+    reporters: list[Any] = field(default_factory=list)
+
+    def on_update(self, event: UpdateEvent) -> None:
+        for r in self.reporters:
+            r.on_update(event)
+
+    def on_validation(self, event: ValidationEvent) -> None:
+        for r in self.reporters:
+            r.on_validation(event)
+
+    def on_finish(self, event: FinishEvent) -> None:
+        for r in self.reporters:
+            r.on_finish(event)
+
+
+def protocol_of(config: TrainConfig) -> Protocol:
+    return Protocol(
+        budget=config.budget,
+        criterion=config.criterion,
+        window=config.criterion_window,
+        threshold=config.validation_threshold,
+        max_attempts=config.max_attempts,
+        retrain_min=config.retrain_min,
+        retrain_max=config.retrain_max,
+    )
+
+
+class Trainer:
+    def __init__(
+        self,
+        config: TrainConfig,
+        reporter: Reporter | None = None,
+        env_info: EnvInfo | None = None,
+    ) -> None:
+        self.config = config
+        self.reporter = reporter or NullReporter()
+        self.env_info = env_info or describe_env(config.env)
+        torch.set_num_threads(config.torch_threads)
+        self.seeds = config.seeds()
+        info = self.env_info
+        self.actor = BatchedMLP((info.obs_dim, *config.hidden, info.n_actions), self.seeds, stream=1)
+        self.critic = (
+            BatchedMLP((info.obs_dim, *config.hidden, 1), self.seeds, stream=2)
+            if config.uses_critic
+            else None
+        )
+        self.actor_opt = torch.optim.Adam(self.actor.params, lr=config.lr_actor)
+        self.critic_opt = (
+            torch.optim.Adam(self.critic.params, lr=config.lr_critic) if self.critic else None
+        )
+        protocol = protocol_of(config)
+        self.lifecycles = [Lifecycle(protocol) for _ in self.seeds]
+        self.active: list[int] = list(range(len(self.seeds)))
+        self.sigma = float(config.sigma)
+        self.updates = 0
+        self.train_steps = 0
+        self.validation_steps = 0
+        self.validation_seconds = 0.0
+        self.elapsed = 0.0  # seconds spent in step(), carried across checkpoints
+        self.results: dict[int, RepetitionResult] = {}
+        self.rng = np.random.default_rng([config.seed, len(self.seeds), 0x5EED])
+        self.pool = VectorEnvPool(config.env)
+
+    # -- the loop -------------------------------------------------------------------------
+    def run(self) -> list[RepetitionResult]:
+        try:
+            while self.step():
+                pass
+        finally:
+            self.pool.close()
+        return self.ordered_results()
+
+    def ordered_results(self) -> list[RepetitionResult]:
+        return [self.results[i] for i in sorted(self.results)]
+
+    @property
+    def finished(self) -> bool:
+        return not self.active
+
+    def step(self) -> bool:
+        """One update of every active repetition. Returns False when all have finished."""
+        if not self.active:
+            return False
+        started = time.perf_counter()
+        n_eps = min(self.config.update_every, min(self.lifecycles[i].budget_left() for i in self.active))
+        rows = list(self.active)
+        env = self.pool.get(len(rows) * n_eps)
+        sigma = np.full(len(rows), self.sigma)
+        roll = play(env, self.actor.forward_numpy, len(rows), n_eps, self.rng, sigma=sigma)
+        self.train_steps += roll.steps
+        a_loss, c_loss = self._update(roll)
+        self.sigma *= self.config.anneal  # sigma <- eps * sigma after every update (§2.1)
+        self.updates += 1
+
+        finite = self.actor.finite() & np.isfinite(a_loss)
+        if self.critic is not None:
+            finite &= self.critic.finite() & np.isfinite(c_loss)
+        returns = roll.returns
+        event = UpdateEvent(
+            update=self.updates,
+            rows=rows,
+            first_episode=[self.lifecycles[i].episodes for i in rows],
+            returns=[returns[j].tolist() for j in range(len(rows))],
+            recent_mean=[],
+            states=[],
+            sigma=[self.sigma] * len(rows),
+            actor_loss=a_loss.tolist(),
+            critic_loss=None if c_loss is None else c_loss.tolist(),
+            steps=roll.steps,
+        )
+        decisions = [
+            self.lifecycles[i].after_update(event.returns[j], bool(finite[j])) for j, i in enumerate(rows)
+        ]
+        event.recent_mean = [self.lifecycles[i].recent_mean for i in rows]
+        event.states = [self.lifecycles[i].state.value for i in rows]
+        self.reporter.on_update(event)
+        self.elapsed += time.perf_counter() - started
+        for j, (i, decision) in enumerate(zip(rows, decisions)):
+            if decision is Decision.VALIDATE:
+                decision = self._validate(i, j)
+            if decision is Decision.STOP:
+                self._finish(i, j)
+        keep = [j for j, i in enumerate(rows) if not self.lifecycles[i].done]
+        if len(keep) < len(rows):
+            self._keep(keep)
+        self.active = [rows[j] for j in keep]
+        return bool(self.active)
+
+    def _update(self, roll: Rollout) -> tuple[np.ndarray, np.ndarray | None]:
+        cfg = self.config
+        r, f, horizon = roll.actions.shape
+        obs = torch.from_numpy(roll.obs)  # [R, f, T+1, d]
+        d = obs.shape[-1]
+        mask = torch.from_numpy(roll.mask.astype(np.float32))
+        logits = self.actor.forward(obs[:, :, :horizon].reshape(r, f * horizon, d))
+        logp = log_probs(logits.reshape(r, f, horizon, -1), torch.from_numpy(roll.actions))
+        values_t = None
+        values_np = None
+        if self.critic is not None:
+            values_t = self.critic.forward(obs.reshape(r, f * (horizon + 1), d)).reshape(r, f, horizon + 1)
+            values_np = values_t.detach().numpy()
+        weights, targets = actor_weights_and_critic_targets(
+            cfg.variant,
+            roll.rewards,
+            values_np,
+            roll.lengths,
+            roll.terminated,
+            float(cfg.gamma),
+            cfg.depth,
+            bootstrap_truncation=cfg.truncation == "bootstrap",
+        )
+        loss_a = actor_loss(logp, torch.from_numpy(weights.astype(np.float32)), mask)
+        total = loss_a.sum()
+        loss_c = None
+        if values_t is not None and targets is not None:
+            loss_c = critic_loss(values_t[..., :horizon], torch.from_numpy(targets.astype(np.float32)), mask)
+            total = total + loss_c.sum()
+        self.actor_opt.zero_grad(set_to_none=True)
+        if self.critic_opt is not None:
+            self.critic_opt.zero_grad(set_to_none=True)
+        total.backward()
+        self.actor_opt.step()
+        if self.critic_opt is not None:
+            self.critic_opt.step()
+        a = loss_a.detach().numpy().astype(np.float64)
+        c = None if loss_c is None else loss_c.detach().numpy().astype(np.float64)
+        return a, c
+
+    def _validate(self, index: int, row: int) -> Decision:
+        """1000 episodes (validation_episodes) of the frozen clean policy, as one batch."""
+        cfg = self.config
+        life = self.lifecycles[index]
+        started = time.perf_counter()
+        env = self.pool.get(cfg.validation_episodes)
+        rng = np.random.default_rng([self.seeds[index], life.attempts + 1, 0xA11D])
+        rows = slice(row, row + 1)
+        roll = play(
+            env,
+            lambda o: self.actor.forward_numpy(o, rows),
+            1,
+            cfg.validation_episodes,
+            rng,
+            greedy=cfg.validation_policy == "greedy",
+            record=False,
+        )
+        seconds = time.perf_counter() - started
+        self.validation_seconds += seconds
+        self.elapsed += seconds
+        self.validation_steps += roll.steps
+        returns = roll.returns[0]
+        score = float(returns.mean())
+        decision = life.after_validation(score)
+        self.reporter.on_validation(
+            ValidationEvent(
+                index=index,
+                attempt=life.attempts,
+                returns=returns,
+                lengths=roll.lengths[0],
+                truncated=~roll.terminated[0],
+                mean=score,
+                passed=life.state is State.SOLVED,
+                train_episodes=life.episodes,
+            )
+        )
+        return decision
+
+    def _finish(self, index: int, row: int) -> None:
+        life = self.lifecycles[index]
+        result = RepetitionResult(
+            index=index,
+            seed=self.seeds[index],
+            status=life.state.value,
+            reason=life.reason,
+            train_episodes=life.episodes,
+            validations=list(life.validations),
+            criterion_episodes=life.criterion_episodes,
+            wall_seconds=self.elapsed,
+        )
+        self.results[index] = result
+        actor = self.actor.module(row, softmax=True)
+        critic = self.critic.module(row, softmax=False) if self.critic else None
+        self.reporter.on_finish(FinishEvent(result, actor, critic))
+
+    def _keep(self, rows: list[int]) -> None:
+        """Drop finished repetitions from the networks and their Adam states."""
+        for net, opt_name, lr in (
+            (self.actor, "actor_opt", self.config.lr_actor),
+            (self.critic, "critic_opt", self.config.lr_critic),
+        ):
+            if net is None:
+                continue
+            old_opt: torch.optim.Adam = getattr(self, opt_name)
+            old_state = [old_opt.state.get(p, {}) for p in net.params]
+            net.keep(rows)
+            new_opt = torch.optim.Adam(net.params, lr=lr)
+            index = torch.as_tensor(rows, dtype=torch.long)
+            for p, st in zip(net.params, old_state):
+                if st:
+                    new_opt.state[p] = {
+                        "step": st["step"].clone(),
+                        "exp_avg": st["exp_avg"][index].clone(),
+                        "exp_avg_sq": st["exp_avg_sq"][index].clone(),
+                    }
+            setattr(self, opt_name, new_opt)
+
+    # -- checkpoints ----------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        """Everything needed to continue bit-for-bit: weights, optimisers, sigma, RNG, lifecycles."""
+        return {
+            "config": self.config.model_dump(mode="json"),
+            "active": list(self.active),
+            "sigma": self.sigma,
+            "updates": self.updates,
+            "train_steps": self.train_steps,
+            "validation_steps": self.validation_steps,
+            "elapsed": self.elapsed,
+            "rng": self.rng.bit_generator.state,
+            "lifecycles": [life.state_dict() for life in self.lifecycles],
+            "results": {i: r.as_dict() | {"index": r.index} for i, r in self.results.items()},
+            "actor": self.actor.state_dict(),
+            "actor_opt": self.actor_opt.state_dict(),
+            "critic": self.critic.state_dict() if self.critic else None,
+            "critic_opt": self.critic_opt.state_dict() if self.critic_opt else None,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        protocol = protocol_of(self.config)
+        self.active = list(state["active"])
+        self.lifecycles = [Lifecycle.from_state_dict(protocol, d) for d in state["lifecycles"]]
+        self.sigma = float(state["sigma"])
+        self.updates = int(state["updates"])
+        self.train_steps = int(state["train_steps"])
+        self.validation_steps = int(state["validation_steps"])
+        self.elapsed = float(state["elapsed"])
+        self.rng.bit_generator.state = state["rng"]
+        self.results = {
+            int(i): RepetitionResult(**{k: v for k, v in d.items()}) for i, d in state["results"].items()
+        }
+        for net, opt_name, lr, key in (
+            (self.actor, "actor_opt", self.config.lr_actor, "actor"),
+            (self.critic, "critic_opt", self.config.lr_critic, "critic"),
+        ):
+            if net is None:
+                continue
+            net.replace(state[key])
+            opt = torch.optim.Adam(net.params, lr=lr)
+            opt.load_state_dict(state[f"{key}_opt"])
+            setattr(self, opt_name, opt)

@@ -1,0 +1,1 @@
+"""Tracking adapters: the engine's Reporter interface written to MLflow."""

@@ -1,0 +1,78 @@
+"""Where runs go: the embedded default store and checks that a tracking URI answers."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from urllib.parse import urlparse
+
+from pgservice.engine.config import ConfigError
+
+DEFAULT_HOME_ENV = "PGSERVICE_HOME"
+
+
+def embedded_root() -> Path:
+    """`mlruns/` under PGSERVICE_HOME or the current directory, as an absolute path."""
+    base = Path(os.environ.get(DEFAULT_HOME_ENV) or Path.cwd())
+    return (base / "mlruns").resolve()
+
+
+def default_tracking_uri() -> str:
+    """The embedded store: a sqlite database with local artifacts, both under mlruns/."""
+    root = embedded_root()
+    root.mkdir(parents=True, exist_ok=True)
+    return f"sqlite:///{root / 'mlflow.db'}"
+
+
+def artifact_location_for(tracking_uri: str, experiment: str) -> str | None:
+    """Artifact root for a new experiment: under mlruns/artifacts for a sqlite store.
+
+    A server (http/https) proxies or chooses its own artifact store, so None there.
+    """
+    parsed = urlparse(tracking_uri)
+    if parsed.scheme.startswith("sqlite"):
+        db_path = Path(parsed.path)
+        root = db_path.parent / "artifacts" / experiment
+        return root.resolve().as_uri()
+    return None
+
+
+def resolve_tracking_uri(uri: str | None) -> str:
+    if not uri:
+        return default_tracking_uri()
+    parsed = urlparse(uri)
+    if parsed.scheme in ("http", "https", "databricks"):
+        return uri.rstrip("/")
+    if parsed.scheme.startswith("sqlite") or parsed.scheme.startswith("postgresql") or parsed.scheme in (
+        "mysql",
+        "mssql",
+    ):
+        if parsed.scheme.startswith("sqlite"):
+            path = Path(parsed.path)
+            if not path.parent.exists():
+                raise ConfigError(f"tracking-uri: directory {path.parent} does not exist")
+        return uri
+    if parsed.scheme in ("", "file"):
+        raise ConfigError(
+            f"tracking-uri: {uri!r} is a plain file store, which MLflow >= 3.13 refuses; "
+            "use sqlite:///ABS/PATH/mlflow.db or an http:// server"
+        )
+    raise ConfigError(f"tracking-uri: unsupported scheme {parsed.scheme!r} in {uri!r}")
+
+
+def check_reachable(tracking_uri: str, timeout: float = 5.0) -> None:
+    """Fail fast, before any work, when a tracking server does not answer."""
+    parsed = urlparse(tracking_uri)
+    if parsed.scheme not in ("http", "https"):
+        return
+    import requests
+
+    try:
+        response = requests.get(f"{tracking_uri}/health", timeout=timeout)
+    except requests.RequestException as err:
+        reason = type(err).__name__
+        raise ConfigError(f"tracking-uri: MLflow server {tracking_uri} is unreachable ({reason})") from None
+    if response.status_code >= 400:
+        raise ConfigError(
+            f"tracking-uri: MLflow server {tracking_uri} answered HTTP {response.status_code} on /health"
+        )
