@@ -29,7 +29,7 @@ class LiveProgress:
         self._last = 0.0
         self._period = 1.0 / refresh_per_second
 
-    def __enter__(self) -> "LiveProgress":
+    def __enter__(self) -> LiveProgress:
         self._live = Live(self.table(), console=self.console, auto_refresh=False, transient=True)
         self._live.__enter__()
         return self

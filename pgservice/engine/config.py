@@ -69,7 +69,7 @@ class TrainConfig(BaseModel):
         return filled
 
     @model_validator(mode="after")
-    def _check(self) -> "TrainConfig":
+    def _check(self) -> TrainConfig:
         if self.retrain_min > self.retrain_max:
             raise ValueError("retrain_min must not exceed retrain_max")
         return self

@@ -143,7 +143,7 @@ class Lifecycle:
         }
 
     @classmethod
-    def from_state_dict(cls, protocol: Protocol, data: dict[str, Any]) -> "Lifecycle":
+    def from_state_dict(cls, protocol: Protocol, data: dict[str, Any]) -> Lifecycle:
         data = dict(data)
         data["state"] = State(data["state"])
         return cls(protocol=protocol, **data)

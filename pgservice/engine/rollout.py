@@ -7,8 +7,8 @@ ended (including Gymnasium's autoreset step) are masked out and never reach the 
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gymnasium as gym
 import numpy as np

@@ -113,7 +113,7 @@ class MlflowReporter:
         run_name: str | None = None,
         tags: dict[str, str] | None = None,
         log_models: bool = True,
-    ) -> "MlflowReporter":
+    ) -> MlflowReporter:
         """Open the set's run (or use parent_run_id) and one nested run per repetition."""
         started = time.perf_counter()
         experiment_id = ensure_experiment(tracking_uri, experiment)

@@ -64,7 +64,7 @@ def test_retraining_with_mean_below_criterion_keeps_training():
 def test_four_failed_validations_fail():
     life = Lifecycle(P)
     trained(life, 490.0, 10)
-    for attempt in range(3):
+    for _attempt in range(3):
         assert life.after_validation(400.0) is Decision.TRAIN
         assert trained(life, 490.0, 3) is Decision.VALIDATE
     assert life.after_validation(400.0) is Decision.STOP

@@ -1,0 +1,5 @@
+"""`python -m pgservice` is the `pgservice` command."""
+
+from pgservice.cli import main
+
+main()

@@ -1,0 +1,20 @@
+#!/usr/bin/env bash
+# Set up (or refresh) the project's virtual environment in .venv: CPU torch first, then
+# pgservice with its test extras. Idempotent and quick when nothing changed.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
+# A plain `torch` requirement would pull a multi-GB CUDA build; the CPU wheel comes first.
+if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
+  "${PIP[@]}" install "torch==${PGSERVICE_TORCH_VERSION:-2.13.0}"
+fi
+stamp=.venv/.pgservice-installed
+want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
+if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
+  "${PIP[@]}" install -e '.[test]'
+  echo "$want" > "$stamp"
+fi

@@ -1,0 +1,160 @@
+"""`pgservice train`: a real run into the embedded MLflow store, and the model round trip."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from tests.conftest import run_cli
+
+# Scaled-down protocol so validation and retraining happen within a few hundred episodes.
+FAST_YAML = {
+    "algo": "actor-critic",
+    "criterion": 20.0,
+    "criterion_window": 20,
+    "validation_episodes": 40,
+    "validation_threshold": 25.0,
+    "budget": 200,
+}
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("train")
+    cfg = cwd / "fast.yaml"
+    cfg.write_text(yaml.safe_dump(FAST_YAML))
+    proc = run_cli(
+        ["train", "--config", str(cfg), "--repetitions", "2", "--seed", "3", "--output", "out.json", "--no-progress",
+         "--experiment", "cli-test"],
+        cwd,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return cwd, json.loads((cwd / "out.json").read_text()), proc
+
+
+def test_output_json_schema(trained):
+    _, out, _ = trained
+    assert set(out) >= {"config", "wall_seconds", "repetitions"}
+    assert out["config"]["algo"] == "actor-critic" and out["config"]["budget"] == 200
+    assert out["config"]["depth"] == 100  # the report's selected set fills what the file leaves out
+    assert [r["seed"] for r in out["repetitions"]] == [3, 4]
+    for r in out["repetitions"]:
+        assert r["status"] in ("solved", "failed")
+        assert (r["reason"] is None) == (r["status"] == "solved")
+        assert 0 < r["train_episodes"] <= 200
+        assert all(isinstance(v, float) for v in r["validations"])
+        assert isinstance(r["mlflow_run_id"], str) and len(r["mlflow_run_id"]) == 32
+
+
+def test_mlflow_run_tree(trained):
+    from mlflow import MlflowClient
+
+    cwd, out, _ = trained
+    db = cwd / "mlruns" / "mlflow.db"
+    assert db.exists()
+    client = MlflowClient(f"sqlite:///{db}")
+    exp = client.get_experiment_by_name("cli-test")
+    assert exp.artifact_location.startswith(f"file://{cwd / 'mlruns' / 'artifacts'}")
+    runs = client.search_runs([exp.experiment_id])
+    parents = [r for r in runs if r.data.tags.get("pgservice.kind") == "set"]
+    assert len(parents) == 1 and parents[0].info.status == "FINISHED"
+    parent = parents[0]
+    assert parent.data.params["sigma"] == "0.0449" and parent.data.params["variant"] == "ac-full"
+    assert parent.data.metrics["repetitions"] == 2
+    for rep in out["repetitions"]:
+        run = client.get_run(rep["mlflow_run_id"])
+        assert run.info.status == "FINISHED"
+        assert run.data.tags["mlflow.parentRunId"] == parent.info.run_id
+        assert run.data.tags["status"] == rep["status"]
+        assert run.data.tags["reason"] == (rep["reason"] or "")
+        assert run.data.params["repetition_seed"] == str(rep["seed"])
+        history = client.get_metric_history(run.info.run_id, "train_return")
+        assert sorted(m.step for m in history) == list(range(rep["train_episodes"]))
+        assert all(m.value >= 8 for m in history)  # CartPole episodes last at least 8 steps
+        vals = client.get_metric_history(run.info.run_id, "validation_mean")
+        assert [round(m.value, 4) for m in sorted(vals, key=lambda m: m.step)] == [round(v, 4) for v in rep["validations"]]
+        artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "validation")}
+        for k in range(1, len(rep["validations"]) + 1):
+            assert f"validation/attempt_{k}.json" in artifacts
+            assert f"validation/attempt_{k}_hist.png" in artifacts
+    assert any(rep["validations"] for rep in out["repetitions"]), "the fast protocol should validate"
+
+
+def test_validation_artifact_holds_every_return(trained, tmp_path):
+    from mlflow import MlflowClient
+
+    cwd, out, _ = trained
+    client = MlflowClient(f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
+    rep = next(r for r in out["repetitions"] if r["validations"])
+    path = client.download_artifacts(rep["mlflow_run_id"], "validation/attempt_1.json", str(tmp_path))
+    data = json.loads(open(path).read())
+    assert len(data["returns"]) == 40
+    assert np.mean(data["returns"]) == pytest.approx(rep["validations"][0], rel=1e-5)
+    png = client.download_artifacts(rep["mlflow_run_id"], "validation/attempt_1_hist.png", str(tmp_path))
+    assert open(png, "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+
+
+def test_logged_models_load_and_play_a_batch(trained):
+    import mlflow
+    from mlflow import MlflowClient
+
+    cwd, out, _ = trained
+    uri = f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}"
+    mlflow.set_tracking_uri(uri)
+    run = MlflowClient(uri).get_run(out["repetitions"][0]["mlflow_run_id"])
+    actor = mlflow.pytorch.load_model(run.data.tags["model_uri.actor"])
+    critic = mlflow.pytorch.load_model(run.data.tags["model_uri.critic"])
+    envs = gym.make_vec("CartPole-v1", num_envs=16)
+    obs, _ = envs.reset(seed=0)
+    total = np.zeros(16)
+    alive = np.ones(16, dtype=bool)
+    for _ in range(500):
+        with torch.no_grad():
+            probs = actor(torch.as_tensor(obs)).numpy()
+            values = critic(torch.as_tensor(obs)).numpy()
+        assert probs.shape == (16, 2) and values.shape == (16, 1)
+        np.testing.assert_allclose(probs.sum(-1), 1.0, rtol=1e-5)
+        obs, r, term, trunc, _ = envs.step(probs.argmax(-1))
+        total += r * alive
+        alive &= ~(term | trunc)
+        if not alive.any():
+            break
+    assert total.min() >= 8
+
+
+def test_same_command_same_numbers(trained, tmp_path):
+    cwd, out, _ = trained
+    cfg = cwd / "fast.yaml"
+    proc = run_cli(
+        ["train", "--config", str(cfg), "--repetitions", "2", "--seed", "3", "--output", "again.json", "--no-progress",
+         "--no-log-models"],
+        tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    again = json.loads((tmp_path / "again.json").read_text())
+    strip = lambda o: [{k: v for k, v in r.items() if k not in ("mlflow_run_id", "wall_seconds")} for r in o["repetitions"]]  # noqa: E731
+    assert strip(again) == strip(out)
+
+
+def test_flags_override_yaml(tmp_path):
+    from pgservice.cli import merged_config
+
+    f = tmp_path / "c.yaml"
+    f.write_text(yaml.safe_dump({"algo": "actor-critic", "sigma": 0.1, "depth": 50}))
+    cfg = merged_config(f, {"sigma": 0.03, "depth": None})
+    assert (cfg.sigma, cfg.depth, cfg.gamma) == (0.03, 50, 0.995)
+
+
+def test_tune_config_file_trains_its_selected_set(tmp_path):
+    from pathlib import Path
+
+    from pgservice.cli import merged_config
+
+    repo = Path(__file__).resolve().parents[2]
+    cfg = merged_config(repo / "tune_configs" / "reinforce.yaml", {})
+    assert (cfg.algo, cfg.sigma, cfg.gamma, cfg.update_every, cfg.budget) == ("reinforce", 0.0671, 0.9975, 10, 10000)
+    cfg = merged_config(repo / "tune_configs" / "actor_critic.yaml", {"budget": 500})
+    assert (cfg.algo, cfg.sigma, cfg.depth, cfg.budget) == ("actor-critic", 0.0449, 100, 500)
