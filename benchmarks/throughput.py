@@ -72,7 +72,7 @@ def time_validation(actor: torch.nn.Module, episodes: int = 1000, repeats: int =
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--direct-trajectories", type=int, default=300)
+    ap.add_argument("--direct-trajectories", type=int, default=1000)
     ap.add_argument("--budget", type=int, default=10_000)
     ap.add_argument("--repetitions", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")

@@ -12,17 +12,36 @@ import torch
 
 
 def log_probs(logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-    """log pi(a_t|s_t) of the clean softmax (SPEC.md: the noise does not enter the loss)."""
+    """log pi(a_t|s_t) of the clean softmax (SPEC.md: the noise does not enter the loss).
+
+    With two actions, log softmax(l)_a = -softplus((1 - 2a)(l_1 - l_0)): the same value,
+    computed over [..] instead of [.., 2] (log_softmax over a last axis of 2 is slow on CPU).
+    """
+    if logits.shape[-1] == 2:
+        sign = 1.0 - 2.0 * actions.to(logits.dtype)
+        return -torch.nn.functional.softplus(sign * (logits[..., 1] - logits[..., 0]))
     return torch.log_softmax(logits, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
 
 
-def actor_loss(logp: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def _per_repetition_mean(x: torch.Tensor, trajectories: int | None) -> torch.Tensor:
+    """Sum over every axis but the first, divided by the number of trajectories.
+
+    For [R, f, T] inputs that is mean_f sum_t; a packed [R, S] input (each repetition's f
+    trajectories laid end to end, see trainer) passes trajectories=f and gets the same value.
+    """
+    n = x.shape[1] if trajectories is None else trajectories
+    return x.reshape(x.shape[0], -1).sum(-1) / n
+
+
+def actor_loss(
+    logp: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor, trajectories: int | None = None
+) -> torch.Tensor:
     """-mean_f sum_t w_t log pi(a_t|s_t); weights are detached constants. Returns [R]."""
-    per_trajectory = (weights.detach() * logp * mask).sum(-1)
-    return -per_trajectory.mean(-1)
+    return -_per_repetition_mean(weights.detach() * logp * mask, trajectories)
 
 
-def critic_loss(values: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+def critic_loss(
+    values: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, trajectories: int | None = None
+) -> torch.Tensor:
     """mean_f sum_t (target_t - V(s_t))^2, the squared error against detached targets. Returns [R]."""
-    per_trajectory = ((targets.detach() - values) ** 2 * mask).sum(-1)
-    return per_trajectory.mean(-1)
+    return _per_repetition_mean((targets.detach() - values) ** 2 * mask, trajectories)

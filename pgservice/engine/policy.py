@@ -39,6 +39,7 @@ class BatchedMLP:
             self.params += [w.requires_grad_(), b.requires_grad_()]
         self._np = [p.detach().numpy() for p in self.params]
         self._buffers: dict = {}
+        self._folded_version: tuple | None = None
 
     @property
     def repetitions(self) -> int:
@@ -56,26 +57,35 @@ class BatchedMLP:
     def forward_numpy(self, x: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
         """The same forward pass without autograd, in numpy: x [R', B, in] -> [R', B, out].
 
-        Output buffers are reused per input shape (the rollout calls this every step), so
-        the returned array is only valid until the next call with the same shape.
+        The rollout calls this every step, so it is built for small batches: the first
+        layer's bias is folded into its weights (x gets a column of ones; refreshed when an
+        optimiser step changed the parameters) and output buffers are reused per input
+        shape. The returned array is valid until the next call with the same shape.
         """
-        n_layers = len(self._np) // 2
+        version = tuple(p._version for p in self.params)
+        if version != self._folded_version:
+            w1, b1 = self._np[0], self._np[1]
+            self._folded = np.concatenate([w1, b1], axis=1)  # [R, in+1, hidden]
+            self._folded_version = version
         key = (x.shape, rows.start, rows.stop)
         bufs = self._buffers.get(key)
         if bufs is None:
-            bufs = []
-            r = x.shape[0]
-            for i in range(n_layers):
-                bufs.append(np.empty((r, x.shape[1], self._np[2 * i].shape[-1]), dtype=np.float32))
-            self._buffers[key] = bufs
-        for i in range(n_layers):
-            out = bufs[i]
-            np.matmul(x, self._np[2 * i][rows], out=out)
-            out += self._np[2 * i + 1][rows]
-            if i < n_layers - 1:
-                np.maximum(out, 0.0, out=out)
-            x = out
-        return x
+            r, b, d = x.shape
+            xa = np.ones((r, b, d + 1), dtype=np.float32)
+            outs = [np.empty((r, b, self._np[2 * i].shape[-1]), dtype=np.float32) for i in range(len(self._np) // 2)]
+            bufs = self._buffers[key] = (xa, outs)
+        xa, outs = bufs
+        xa[..., :-1] = x
+        n_layers = len(self._np) // 2
+        out = outs[0]
+        np.matmul(xa, self._folded[rows], out=out)
+        for i in range(1, n_layers):
+            np.maximum(out, 0.0, out=out)
+            nxt = outs[i]
+            np.matmul(out, self._np[2 * i][rows], out=nxt)
+            nxt += self._np[2 * i + 1][rows]
+            out = nxt
+        return out
 
     def keep(self, rows: Sequence[int]) -> None:
         """Drop every repetition not in rows (finished repetitions stop costing compute)."""
@@ -83,12 +93,14 @@ class BatchedMLP:
         self.params = [p.detach()[index].clone().requires_grad_() for p in self.params]
         self._np = [p.detach().numpy() for p in self.params]
         self._buffers = {}
+        self._folded_version = None
 
     def replace(self, tensors: Sequence[torch.Tensor]) -> None:
         """Take these tensors (e.g. from a checkpoint) as the parameters, batch size included."""
         self.params = [t.detach().clone().requires_grad_() for t in tensors]
         self._np = [p.detach().numpy() for p in self.params]
         self._buffers = {}
+        self._folded_version = None
 
     def finite(self) -> np.ndarray:
         """[R] bool: every parameter of the repetition is finite."""

@@ -9,6 +9,7 @@ Targets are constants for the gradient, so these work in float64 numpy.
 from __future__ import annotations
 
 import numpy as np
+from scipy.signal import lfilter
 
 
 def time_mask(lengths: np.ndarray, horizon: int) -> np.ndarray:
@@ -19,12 +20,9 @@ def time_mask(lengths: np.ndarray, horizon: int) -> np.ndarray:
 def reward_to_go(rewards: np.ndarray, lengths: np.ndarray, gamma: float) -> np.ndarray:
     """G_t = sum_{k>=t} gamma^(k-t) r_k within each trajectory (Algorithm 1: R <- r_t + gamma R)."""
     rewards = np.where(time_mask(lengths, rewards.shape[-1]), rewards, 0.0).astype(np.float64)
-    out = np.zeros_like(rewards)
-    running = np.zeros(rewards.shape[:-1], dtype=np.float64)
-    for t in range(rewards.shape[-1] - 1, -1, -1):
-        running = rewards[..., t] + gamma * running
-        out[..., t] = running
-    return out
+    # The backward recursion y_t = r_t + gamma y_{t+1} as a first-order IIR filter run over
+    # the reversed time axis (padding is zero, so it contributes nothing).
+    return lfilter([1.0], [1.0, -gamma], rewards[..., ::-1], axis=-1)[..., ::-1].copy()
 
 
 def n_step_targets(

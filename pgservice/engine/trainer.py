@@ -25,6 +25,7 @@ from pgservice.engine.config import TrainConfig
 from pgservice.engine.envs import EnvInfo, VectorEnvPool, describe_env
 from pgservice.engine.lifecycle import Decision, Lifecycle, Protocol, State
 from pgservice.engine.losses import actor_loss, critic_loss, log_probs
+from pgservice.engine.memory import keep_freed_memory
 from pgservice.engine.policy import BatchedMLP
 from pgservice.engine.returns import actor_weights_and_critic_targets
 from pgservice.engine.rollout import Rollout, play
@@ -132,6 +133,26 @@ def protocol_of(config: TrainConfig) -> Protocol:
     )
 
 
+class _Packing:
+    """Each repetition's valid steps laid end to end: [R, f, T, ...] -> [R, S, ...]."""
+
+    def __init__(self, mask: np.ndarray) -> None:
+        r = mask.shape[0]
+        self.index = np.nonzero(mask)  # (rep, trajectory, t), sorted by rep then trajectory then t
+        counts = mask.reshape(r, -1).sum(1)
+        self.size = int(counts.max())
+        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        position = np.arange(self.index[0].size) - np.repeat(starts, counts)
+        self.packed_index = (self.index[0], position)
+        self.valid = np.zeros((r, self.size), dtype=np.float32)
+        self.valid[self.packed_index] = 1.0
+
+    def gather(self, x: np.ndarray) -> np.ndarray:
+        out = np.zeros((x.shape[0], self.size, *x.shape[3:]), dtype=x.dtype)
+        out[self.packed_index] = x[self.index]
+        return out
+
+
 class Trainer:
     def __init__(
         self,
@@ -143,6 +164,7 @@ class Trainer:
         self.reporter = reporter or NullReporter()
         self.env_info = env_info or describe_env(config.env)
         torch.set_num_threads(config.torch_threads)
+        keep_freed_memory()
         self.seeds = config.seeds()
         info = self.env_info
         self.actor = BatchedMLP((info.obs_dim, *config.hidden, info.n_actions), self.seeds, stream=1)
@@ -234,33 +256,47 @@ class Trainer:
         return bool(self.active)
 
     def _update(self, roll: Rollout) -> tuple[np.ndarray, np.ndarray | None]:
+        """Targets, losses and one Adam step per network over the update's trajectories.
+
+        The networks only see the steps that belong to an episode: each repetition's f
+        trajectories are packed end to end into [R, S, d] (S = the longest total length),
+        which halves the work against the padded [R, f, T] record on CartPole.
+        """
         cfg = self.config
         r, f, horizon = roll.actions.shape
-        obs = torch.from_numpy(roll.obs)  # [R, f, T+1, d]
-        d = obs.shape[-1]
-        mask = torch.from_numpy(roll.mask.astype(np.float32))
-        logits = self.actor.forward(obs[:, :, :horizon].reshape(r, f * horizon, d))
-        logp = log_probs(logits.reshape(r, f, horizon, -1), torch.from_numpy(roll.actions))
-        values_t = None
-        values_np = None
+        pack = _Packing(roll.mask)
+        obs = pack.gather(roll.obs[:, :, :horizon])  # [R, S, d]
+        valid = torch.from_numpy(pack.valid)
+        values_t = values_full = None
         if self.critic is not None:
-            values_t = self.critic.forward(obs.reshape(r, f * (horizon + 1), d)).reshape(r, f, horizon + 1)
-            values_np = values_t.detach().numpy()
+            # V at every visited state, and at each trajectory's final observation s_L.
+            final = roll.obs[np.arange(r)[:, None], np.arange(f)[None, :], roll.lengths]  # [R, f, d]
+            x = torch.from_numpy(np.concatenate([obs, final], axis=1))
+            v = self.critic.forward(x)[..., 0]  # [R, S + f]
+            values_t = v[:, : pack.size]
+            v_np = v.detach().numpy()
+            values_full = np.zeros((r, f, horizon + 1), dtype=np.float64)
+            values_full[pack.index] = v_np[pack.packed_index]
+            values_full[np.arange(r)[:, None], np.arange(f)[None, :], roll.lengths] = v_np[:, pack.size :]
         weights, targets = actor_weights_and_critic_targets(
             cfg.variant,
             roll.rewards,
-            values_np,
+            values_full,
             roll.lengths,
             roll.terminated,
             float(cfg.gamma),
             cfg.depth,
             bootstrap_truncation=cfg.truncation == "bootstrap",
         )
-        loss_a = actor_loss(logp, torch.from_numpy(weights.astype(np.float32)), mask)
+        logits = self.actor.forward(torch.from_numpy(obs))
+        logp = log_probs(logits, torch.from_numpy(pack.gather(roll.actions)))
+        w = torch.from_numpy(pack.gather(weights.astype(np.float32)))
+        loss_a = actor_loss(logp, w, valid, trajectories=f)
         total = loss_a.sum()
         loss_c = None
         if values_t is not None and targets is not None:
-            loss_c = critic_loss(values_t[..., :horizon], torch.from_numpy(targets.astype(np.float32)), mask)
+            target_p = torch.from_numpy(pack.gather(targets.astype(np.float32)))
+            loss_c = critic_loss(values_t, target_p, valid, trajectories=f)
             total = total + loss_c.sum()
         self.actor_opt.zero_grad(set_to_none=True)
         if self.critic_opt is not None:

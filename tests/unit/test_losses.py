@@ -78,3 +78,13 @@ def test_repetitions_get_independent_gradients():
     for g, p in zip(g_batched, net.params):
         torch.testing.assert_close(g, p.grad[0])
         assert (p.grad[1] == 0).all()
+
+
+def test_two_action_log_probs_equal_log_softmax():
+    logits = torch.randn(3, 7, 2, dtype=torch.float64)
+    actions = torch.randint(0, 2, (3, 7))
+    ref = torch.log_softmax(logits, -1).gather(-1, actions[..., None])[..., 0]
+    torch.testing.assert_close(log_probs(logits, actions), ref)
+    three = torch.randn(3, 7, 3, dtype=torch.float64)
+    a3 = torch.randint(0, 3, (3, 7))
+    torch.testing.assert_close(log_probs(three, a3), torch.log_softmax(three, -1).gather(-1, a3[..., None])[..., 0])
