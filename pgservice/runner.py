@@ -12,18 +12,14 @@ from rich.console import Console
 
 from pgservice.engine.config import TrainConfig
 from pgservice.engine.envs import EnvInfo
-from pgservice.engine.trainer import FanOutReporter, Trainer
+from pgservice.engine.trainer import FanOutReporter, RepetitionResult, Trainer
 from pgservice.progress import LiveProgress, results_table
 from pgservice.tracking.mlflow_runs import MlflowReporter
+from pgservice.tracking.writer import TrackingWriter
 
 
-def summarise(config: TrainConfig, results, run_ids: list[str], wall: float, extra: dict | None = None) -> dict[str, Any]:
-    return {
-        "config": config.model_dump(mode="json"),
-        "wall_seconds": wall,
-        "repetitions": [r.as_dict() | {"mlflow_run_id": rid} for r, rid in zip(results, run_ids)],
-        **(extra or {}),
-    }
+def repetition_rows(results: list[RepetitionResult], runs: dict[str, str]) -> list[dict[str, Any]]:
+    return [r.as_dict() | {"mlflow_run_id": runs.get(f"rep{r.index}")} for r in results]
 
 
 def run_set(
@@ -37,13 +33,12 @@ def run_set(
     command: str = "",
 ) -> dict[str, Any]:
     console = console or Console()
-    tracker = MlflowReporter.create(
-        tracking_uri, experiment, config, tags={"pgservice.command": command}, log_models=log_models
-    )
+    started = time.perf_counter()
+    writer = TrackingWriter(tracking_uri)
+    tracker = MlflowReporter.start(writer, experiment, config, tags={"pgservice.command": command},
+                                   log_models=log_models)
     live = LiveProgress(config) if progress else None
     reporter = FanOutReporter([tracker] + ([live] if live else []))
-    started = time.perf_counter()
-    status = "FAILED"
     try:
         trainer = Trainer(config, reporter, env_info=env_info)
         if live:
@@ -51,23 +46,32 @@ def run_set(
                 results = trainer.run()
         else:
             results = trainer.run()
-        wall = time.perf_counter() - started
-        status = "FINISHED"
-    except KeyboardInterrupt:
-        status = "KILLED"
+    except BaseException as err:
+        status = "KILLED" if isinstance(err, KeyboardInterrupt) else "FAILED"
+        tracker.finish_set(None, status=status)
+        try:
+            writer.close(timeout=120)
+        except Exception:  # noqa: BLE001 - the original error is the one to report
+            pass
         raise
-    finally:
-        if status != "FINISHED":
-            tracker.close(status=status)
-            tracker.end_parent(status)
-    summary = summarise(config, results, [r.run_id for r in tracker.runs], wall,
-                        {"mlflow_parent_run_id": tracker.parent_run_id,
-                         "tracking_seconds": tracker.seconds})
-    tracker.close(summary["repetitions"])
-    tracker.end_parent("FINISHED")
+    train_seconds = time.perf_counter() - started
+    rows = [r.as_dict() for r in results]
+    tracker.finish_set(rows, extra_metrics={"wall_seconds": train_seconds})
+    waited = time.perf_counter()
+    runs = writer.close()
+    wait_seconds = time.perf_counter() - waited
+    wall = time.perf_counter() - started
+    summary = {
+        "config": config.model_dump(mode="json"),
+        "wall_seconds": wall,
+        "repetitions": repetition_rows(results, runs),
+        "mlflow_parent_run_id": runs.get("set"),
+        "tracking_seconds": tracker.seconds + wait_seconds,
+    }
     console.print(results_table(config, results, wall))
     console.print(
-        f"MLflow: experiment {experiment!r}, run {tracker.parent_run_id} at {tracking_uri} "
-        f"(tracking took {tracker.seconds:.1f} s of {wall:.1f} s)"
+        f"MLflow: experiment {experiment!r}, run {runs.get('set')} at {tracking_uri} "
+        f"(tracking cost the trainer {tracker.seconds:.2f} s, then {wait_seconds:.2f} s waiting for the writer, "
+        f"of {wall:.1f} s)"
     )
     return summary

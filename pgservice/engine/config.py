@@ -53,7 +53,7 @@ class TrainConfig(BaseModel):
     env: str = Field("CartPole-v1", description="Gymnasium id: Box observations, Discrete actions")
     repetitions: int = Field(5, ge=1, description="independent repetitions trained together")
     seed: int = Field(0, ge=0, description="seed of the first repetition; others follow")
-    torch_threads: int = Field(1, ge=1, description="torch intra-op threads")
+    threads: int = Field(1, ge=1, description="CPU threads for torch and for numpy's BLAS")
 
     @model_validator(mode="before")
     @classmethod

@@ -25,7 +25,7 @@ from pgservice.engine.config import TrainConfig
 from pgservice.engine.envs import EnvInfo, VectorEnvPool, describe_env
 from pgservice.engine.lifecycle import Decision, Lifecycle, Protocol, State
 from pgservice.engine.losses import actor_loss, critic_loss, log_probs
-from pgservice.engine.memory import keep_freed_memory
+from pgservice.engine.memory import keep_freed_memory, limit_threads
 from pgservice.engine.policy import BatchedMLP
 from pgservice.engine.returns import actor_weights_and_critic_targets
 from pgservice.engine.rollout import Rollout, play
@@ -163,7 +163,7 @@ class Trainer:
         self.config = config
         self.reporter = reporter or NullReporter()
         self.env_info = env_info or describe_env(config.env)
-        torch.set_num_threads(config.torch_threads)
+        limit_threads(config.threads)
         keep_freed_memory()
         self.seeds = config.seeds()
         info = self.env_info

@@ -1,41 +1,38 @@
 """The engine's Reporter written to MLflow: one run per set, one nested run per repetition.
 
 Per repetition run: params (the config, the seed), the training return of every episode
-(step = episode index) plus sigma, last-100 mean and losses per update (step = episodes
-trained), every validation's returns as JSON and a histogram PNG of the returns of episodes
+(step = episode index) plus sigma, last-100 mean and losses every 5th update (step =
+episodes trained), every validation's returns as JSON and a histogram PNG of the returns of episodes
 that did not reach the time limit (CartPole: the non-500 returns), the actor (and critic)
-as MLflow pytorch models, and tags with status and reason. Metrics are buffered and sent
-with log_batch, so tracking stays a small fraction of a run.
+as MLflow pytorch models, and tags with status and reason.
+
+The reporter only builds small messages; a TrackingWriter process makes the MLflow calls.
+In deferred mode (Tune trials) nothing reaches MLflow until commit(), which is called right
+before a checkpoint, so MLflow never holds more than the last checkpoint plus what is
+about to be checkpointed: a trial restored from it replays the same events into the same
+runs without duplicates.
 """
 
 from __future__ import annotations
 
 import json
 import time
-from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import torch
 
 from pgservice.engine.config import TrainConfig
 from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
-
-METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
-PARENT_TAG = "mlflow.parentRunId"
-
-
-def _client(tracking_uri: str):
-    from mlflow import MlflowClient
-
-    return MlflowClient(tracking_uri)
+from pgservice.tracking.writer import METRIC_BATCH, TrackingWriter
 
 
 def ensure_experiment(tracking_uri: str, name: str) -> str:
     """The experiment's id, created (with artifacts under mlruns/ for sqlite) if missing."""
+    from mlflow import MlflowClient
+
     from pgservice.tracking.store import artifact_location_for
 
-    client = _client(tracking_uri)
+    client = MlflowClient(tracking_uri)
     exp = client.get_experiment_by_name(name)
     if exp is not None:
         if exp.lifecycle_stage == "deleted":
@@ -74,206 +71,204 @@ def non_limit_histogram(returns: np.ndarray, truncated: np.ndarray, title: str):
     return fig
 
 
-@dataclass
-class RepetitionRun:
-    run_id: str
-    pending: list = field(default_factory=list)
+def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax: bool) -> str:
+    """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI."""
+    import mlflow
+    import mlflow.pytorch
+    import torch
+
+    from pgservice.engine.policy import export_mlp
+
+    module = export_mlp(tensors, softmax)
+    # Several rows keep the exported batch dimension dynamic (one row would fix it at 1).
+    example = np.zeros((8, tensors[0].shape[0]), dtype=np.float32)
+    mlflow.set_tracking_uri(tracking_uri)
+    info = mlflow.pytorch.log_model(
+        module,
+        name=name,
+        input_example=example,
+        run_id=run_id,
+        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+    )
+    return info.model_uri
+
+
+# sigma, last-100 mean and losses every this many updates (train_return: every episode).
+UPDATE_METRICS_EVERY = 5
+
+
+def now_ms() -> int:
+    return int(time.time() * 1000)
 
 
 class MlflowReporter:
-    """Reporter for one hyperparameter set; create() opens the runs, close() ends them."""
+    """Reporter for one set's run tree; the runs are keys "set" and "rep<i>" in the writer."""
 
-    def __init__(
-        self,
-        tracking_uri: str,
-        experiment_id: str,
-        config: TrainConfig,
-        parent_run_id: str,
-        repetition_run_ids: list[str],
-        log_models: bool = True,
-    ) -> None:
-        self.tracking_uri = tracking_uri
-        self.experiment_id = experiment_id
+    def __init__(self, writer: TrackingWriter, config: TrainConfig, log_models: bool = True,
+                 deferred: bool = False) -> None:
+        self.writer = writer
         self.config = config
-        self.parent_run_id = parent_run_id
-        self.runs = [RepetitionRun(rid) for rid in repetition_run_ids]
         self.log_models = log_models
-        self.client = _client(tracking_uri)
-        self.seconds = 0.0  # time spent in tracking calls, to report its cost
-        self.open = {i for i in range(len(self.runs))}
+        self.deferred = deferred
+        self.keys = [f"rep{i}" for i in range(config.repetitions)]
+        self.pending: dict[str, list] = {k: [] for k in self.keys}
+        self.queued: list[tuple] = []
+        self.open = set(self.keys)
+        self.seconds = 0.0  # time the trainer's process spent in this reporter
 
-    # -- creating the run tree --------------------------------------------------------------
+    # -- opening the run tree ---------------------------------------------------------------
     @classmethod
-    def create(
-        cls,
-        tracking_uri: str,
-        experiment: str,
-        config: TrainConfig,
-        parent_run_id: str | None = None,
-        run_name: str | None = None,
-        tags: dict[str, str] | None = None,
-        log_models: bool = True,
-    ) -> MlflowReporter:
-        """Open the set's run (or use parent_run_id) and one nested run per repetition."""
-        started = time.perf_counter()
-        experiment_id = ensure_experiment(tracking_uri, experiment)
-        client = _client(tracking_uri)
+    def start(cls, writer: TrackingWriter, experiment: str, config: TrainConfig, *, parent: str | None = None,
+              run_name: str | None = None, tags: dict[str, str] | None = None, log_models: bool = True,
+              deferred: bool = False, kind: str = "set") -> MlflowReporter:
+        """Create the set's run (child of `parent`, a run id) and one nested run per repetition."""
+        rep = cls(writer, config, log_models, deferred)
         params = config_params(config)
-        if parent_run_id is None:
-            run = client.create_run(
-                experiment_id,
-                run_name=run_name or f"{config.variant}-seed{config.seed}",
-                tags={"pgservice.kind": "set", **(tags or {})},
-            )
-            parent_run_id = run.info.run_id
-            _log_params(client, parent_run_id, params)
-        rep_ids = []
+        writer.send("create", "set", experiment, parent, run_name or f"{config.variant}-seed{config.seed}",
+                    {"pgservice.kind": kind, **(tags or {})}, params)
         for i, seed in enumerate(config.seeds()):
-            run = client.create_run(
-                experiment_id,
-                run_name=f"rep{i}-seed{seed}",
-                tags={PARENT_TAG: parent_run_id, "pgservice.kind": "repetition", "repetition": str(i)},
-            )
-            _log_params(client, run.info.run_id, params | {"repetition_seed": str(seed), "repetition": str(i)})
-            rep_ids.append(run.info.run_id)
-        reporter = cls(tracking_uri, experiment_id, config, parent_run_id, rep_ids, log_models)
-        reporter.seconds += time.perf_counter() - started
-        return reporter
+            writer.send("create", f"rep{i}", experiment, "set", f"rep{i}-seed{seed}",
+                        {"pgservice.kind": "repetition", "repetition": str(i)},
+                        params | {"repetition_seed": str(seed), "repetition": str(i)})
+        return rep
+
+    @classmethod
+    def adopt(cls, writer: TrackingWriter, config: TrainConfig, runs: dict[str, str], finished: set[int],
+              log_models: bool = True, deferred: bool = False) -> MlflowReporter:
+        """Continue in existing runs (a restored trial); finished repetitions stay as they are."""
+        rep = cls(writer, config, log_models, deferred)
+        writer.send("adopt", "set", runs["set"])
+        for i, key in enumerate(rep.keys):
+            if i in finished:
+                rep.open.discard(key)
+                writer.send("known", key, runs[key])
+            else:
+                writer.send("adopt", key, runs[key])
+        return rep
 
     # -- Reporter ---------------------------------------------------------------------------
     def on_update(self, event: UpdateEvent) -> None:
         started = time.perf_counter()
-        now = int(time.time() * 1000)
-        from mlflow.entities import Metric
-
+        ts = now_ms()
         for j, i in enumerate(event.rows):
-            run = self.runs[i]
+            key = self.keys[i]
+            out = self.pending[key]
             first = event.first_episode[j]
-            for k, ret in enumerate(event.returns[j]):
-                run.pending.append(Metric("train_return", float(ret), now, first + k))
+            out.extend(("train_return", float(r), ts, first + k) for k, r in enumerate(event.returns[j]))
+            if event.update % UPDATE_METRICS_EVERY:
+                continue
             step = first + len(event.returns[j])
-            run.pending.append(Metric("sigma", event.sigma[j], now, step))
-            if np.isfinite(event.recent_mean[j]):
-                run.pending.append(Metric("train_return_last100", event.recent_mean[j], now, step))
-            if np.isfinite(event.actor_loss[j]):
-                run.pending.append(Metric("actor_loss", event.actor_loss[j], now, step))
-            if event.critic_loss is not None and np.isfinite(event.critic_loss[j]):
-                run.pending.append(Metric("critic_loss", event.critic_loss[j], now, step))
-            if len(run.pending) >= METRIC_BATCH:
-                self._flush(i)
+            out.append(("sigma", event.sigma[j], ts, step))
+            for name, value in (
+                ("train_return_last100", event.recent_mean[j]),
+                ("actor_loss", event.actor_loss[j]),
+                ("critic_loss", None if event.critic_loss is None else event.critic_loss[j]),
+            ):
+                if value is not None and np.isfinite(value):
+                    out.append((name, float(value), ts, step))
+            if len(out) >= METRIC_BATCH:
+                self._flush(key)
         self.seconds += time.perf_counter() - started
 
     def on_validation(self, event: ValidationEvent) -> None:
         started = time.perf_counter()
-        from mlflow.entities import Metric
-
-        i = event.index
-        run = self.runs[i]
-        now = int(time.time() * 1000)
-        run.pending.append(Metric("validation_mean", event.mean, now, event.attempt))
-        run.pending.append(Metric("validation_train_episodes", float(event.train_episodes), now, event.attempt))
-        self._flush(i)
+        key = self.keys[event.index]
+        ts = now_ms()
+        self.pending[key] += [
+            ("validation_mean", event.mean, ts, event.attempt),
+            ("validation_train_episodes", float(event.train_episodes), ts, event.attempt),
+        ]
+        self._flush(key)
         name = f"validation/attempt_{event.attempt}"
-        self.client.log_dict(
-            run.run_id,
-            {
-                "attempt": event.attempt,
-                "mean": event.mean,
-                "passed": event.passed,
-                "train_episodes": event.train_episodes,
-                "returns": event.returns.tolist(),
-                "truncated": event.truncated.astype(bool).tolist(),
-            },
-            f"{name}.json",
-        )
-        fig = non_limit_histogram(event.returns, event.truncated, f"attempt {event.attempt}")
-        self.client.log_figure(run.run_id, fig, f"{name}_hist.png")
-        import matplotlib.pyplot as plt
-
-        plt.close(fig)
+        data = {
+            "attempt": event.attempt,
+            "mean": event.mean,
+            "passed": event.passed,
+            "train_episodes": event.train_episodes,
+            "returns": event.returns.tolist(),
+            "truncated": event.truncated.astype(bool).tolist(),
+        }
+        self._emit("dict", key, data, f"{name}.json")
+        self._emit("hist", key, np.asarray(event.returns), np.asarray(event.truncated, dtype=bool),
+                   f"attempt {event.attempt}", f"{name}_hist.png")
         self.seconds += time.perf_counter() - started
 
     def on_finish(self, event: FinishEvent) -> None:
         started = time.perf_counter()
-        from mlflow.entities import Metric, RunTag
-
         result = event.result
-        i = result.index
-        run = self.runs[i]
-        self._flush(i)
-        now = int(time.time() * 1000)
+        key = self.keys[result.index]
+        ts = now_ms()
         metrics = [
-            Metric("train_episodes", float(result.train_episodes), now, 0),
-            Metric("validation_attempts", float(len(result.validations)), now, 0),
-            Metric("solved", 1.0 if result.status == "solved" else 0.0, now, 0),
-            Metric("wall_seconds", result.wall_seconds, now, 0),
+            ("train_episodes", float(result.train_episodes), ts, 0),
+            ("validation_attempts", float(len(result.validations)), ts, 0),
+            ("solved", 1.0 if result.status == "solved" else 0.0, ts, 0),
+            ("wall_seconds", result.wall_seconds, ts, 0),
         ]
         if result.criterion_episodes is not None:
-            metrics.append(Metric("criterion_episodes", float(result.criterion_episodes), now, 0))
+            metrics.append(("criterion_episodes", float(result.criterion_episodes), ts, 0))
         if result.validations:
-            metrics.append(Metric("validation_best", max(result.validations), now, 0))
-            metrics.append(Metric("validation_last", result.validations[-1], now, 0))
-        tags = [RunTag("status", result.status), RunTag("reason", result.reason or "")]
-        self.client.log_batch(run.run_id, metrics=metrics, tags=tags)
+            metrics.append(("validation_best", max(result.validations), ts, 0))
+            metrics.append(("validation_last", result.validations[-1], ts, 0))
+        self.pending[key] += metrics
+        self._flush(key)
+        self._emit("tags", key, {"status": result.status, "reason": result.reason or ""})
         if self.log_models:
-            uris = {"actor": self._log_model(run.run_id, event.actor, "actor")}
+            self._emit("model", key, "actor", _tensors(event.actor), True)
             if event.critic is not None:
-                uris["critic"] = self._log_model(run.run_id, event.critic, "critic")
-            self.client.log_batch(run.run_id, tags=[RunTag(f"model_uri.{k}", v) for k, v in uris.items()])
-        self.client.set_terminated(run.run_id, "FINISHED")
-        self.open.discard(i)
+                self._emit("model", key, "critic", _tensors(event.critic), False)
+        self._emit("end", key, "FINISHED")
+        self.open.discard(key)
         self.seconds += time.perf_counter() - started
 
-    # -- ending -----------------------------------------------------------------------------
-    def close(self, results: list[dict[str, Any]] | None = None, status: str = "FINISHED") -> None:
-        """End the set's run with summary metrics; end still-open repetition runs with status."""
-        from mlflow.entities import Metric
+    # -- committing and ending ---------------------------------------------------------------
+    def commit(self) -> dict[str, str]:
+        """Send everything held back and wait until it is written; the key -> run id map."""
+        for key in self.keys:
+            self._flush(key)
+        for op in self.queued:
+            self.writer.send(*op)
+        self.queued.clear()
+        return self.writer.barrier()
 
-        for i in sorted(self.open):
-            try:
-                self._flush(i)
-            finally:
-                self.client.set_terminated(self.runs[i].run_id, status)
+    def finish_set(self, results: list[dict[str, Any]] | None, status: str = "FINISHED",
+                   extra_metrics: dict[str, float] | None = None, tags: dict[str, str] | None = None) -> None:
+        """End still-open repetition runs with status and the set's run with summary metrics."""
+        for key in sorted(self.open):
+            self._flush(key)
+            self._emit("end", key, status)
         self.open.clear()
+        ts = now_ms()
+        metrics = [(k, float(v), ts, 0) for k, v in (extra_metrics or {}).items()]
         if results:
-            now = int(time.time() * 1000)
             solved = [r for r in results if r["status"] == "solved"]
-            vals = [r["validations"][-1] for r in solved]
-            metrics = [
-                Metric("solved_count", float(len(solved)), now, 0),
-                Metric("repetitions", float(len(results)), now, 0),
-            ]
-            if vals:
-                metrics.append(Metric("mean_validation_return", float(np.mean(vals)), now, 0))
-            self.client.log_batch(self.parent_run_id, metrics=metrics)
+            metrics += [("solved_count", float(len(solved)), ts, 0), ("repetitions", float(len(results)), ts, 0)]
+            if solved:
+                metrics.append(("mean_validation_return", float(np.mean([r["validations"][-1] for r in solved])), ts, 0))
+        if metrics:
+            self._emit("metrics", "set", metrics)
+        if tags:
+            self._emit("tags", "set", tags)
+        self._emit("end", "set", status)
 
-    def end_parent(self, status: str = "FINISHED") -> None:
-        self.client.set_terminated(self.parent_run_id, status)
+    def _flush(self, key: str) -> None:
+        out = self.pending[key]
+        if out:
+            self._emit("metrics", key, list(out))
+            out.clear()
 
-    def _flush(self, i: int) -> None:
-        run = self.runs[i]
-        while run.pending:
-            chunk, run.pending = run.pending[:METRIC_BATCH], run.pending[METRIC_BATCH:]
-            self.client.log_batch(run.run_id, metrics=chunk)
-
-    def _log_model(self, run_id: str, module: torch.nn.Module, name: str) -> str:
-        import mlflow.pytorch
-
-        first = next(m for m in module.modules() if isinstance(m, torch.nn.Linear))
-        # Several rows keep the exported batch dimension dynamic (one row would fix it at 1).
-        example = np.zeros((8, first.in_features), dtype=np.float32)
-        mlflow.set_tracking_uri(self.tracking_uri)
-        info = mlflow.pytorch.log_model(
-            module,
-            name=name,
-            input_example=example,
-            run_id=run_id,
-            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-        )
-        return info.model_uri
+    def _emit(self, *op: Any) -> None:
+        if self.deferred:
+            self.queued.append(op)
+        else:
+            self.writer.send(*op)
 
 
-def _log_params(client, run_id: str, params: dict[str, str]) -> None:
-    from mlflow.entities import Param
+def _tensors(module) -> list:
+    """An exported MLP's weights as [W (in, out), b (1, out)] pairs, as BatchedMLP holds them."""
+    import torch
 
-    client.log_batch(run_id, params=[Param(k, v) for k, v in params.items()])
+    out = []
+    for layer in module:
+        if isinstance(layer, torch.nn.Linear):
+            out += [layer.weight.detach().T.contiguous(), layer.bias.detach().reshape(1, -1).clone()]
+    return out

@@ -1,0 +1,1 @@
+"""Orchestration: sweeps on Ray Tune (tuning), the ablation study (ablation)."""

@@ -1,0 +1,109 @@
+"""Search spaces as data: the `space:` section of a tune_configs YAML file.
+
+Each entry names a TrainConfig field and one distribution:
+
+    sigma: {grid: [0.03, 0.0449, 0.0671]}     # a categorical over these values
+    gamma: {uniform: [0.99, 1.0]}             # continuous, uniform
+    sigma: {loguniform: [0.03, 0.15]}         # continuous, log-uniform
+    depth: {randint: [50, 151]}               # integers in [low, high)
+
+This module knows nothing of Ray; tuning.py turns a SearchSpace into Ray Tune's samplers,
+and `point_to_config` is the one function that turns a sampled point into a TrainConfig,
+used both when searching and when replaying a trial (--confirm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pgservice.engine.config import ConfigError, TrainConfig, build_config, load_yaml
+
+KINDS = ("grid", "uniform", "loguniform", "randint")
+FILE_KEYS = {"algo", "fixed", "selected", "space", "search"}
+
+
+@dataclass(frozen=True)
+class Dimension:
+    name: str
+    kind: str
+    values: tuple  # grid: the values; others: (low, high)
+
+
+@dataclass
+class SearchSpace:
+    algo: str
+    fixed: dict[str, Any]
+    dimensions: list[Dimension]
+    selected: dict[str, Any] = field(default_factory=dict)
+    source: str = "space"
+
+    def describe(self) -> dict[str, Any]:
+        return {d.name: {d.kind: list(d.values)} for d in self.dimensions}
+
+
+def load_space(path: Path, algo: str | None = None) -> SearchSpace:
+    """Read and validate a tune_configs file; every problem is one ConfigError line."""
+    data = load_yaml(path)
+    src = str(path)
+    unknown = sorted(set(data) - FILE_KEYS)
+    if unknown:
+        raise ConfigError(f"{src}: unknown top-level field {unknown[0]!r}")
+    file_algo = data.get("algo")
+    if algo is not None and file_algo is not None and file_algo != algo:
+        raise ConfigError(f"{src}: algo is {file_algo!r} but --algo is {algo!r}")
+    algo = algo or file_algo
+    if algo not in ("reinforce", "actor-critic"):
+        raise ConfigError(f"{src}: algo must be reinforce or actor-critic (got {algo!r})")
+    fixed = data.get("fixed") or {}
+    selected = data.get("selected") or {}
+    raw = data.get("space")
+    for name, part in (("fixed", fixed), ("selected", selected)):
+        if not isinstance(part, dict):
+            raise ConfigError(f"{src}: '{name}' must be a mapping")
+    if not isinstance(raw, dict) or not raw:
+        raise ConfigError(f"{src}: 'space' is empty: name at least one field to search")
+    fields = set(TrainConfig.model_fields)
+    dims = []
+    for name, spec in raw.items():
+        where = f"{src}: space.{name}"
+        if name not in fields:
+            raise ConfigError(f"{where}: unknown field")
+        if name in ("algo", "seed", "repetitions"):
+            raise ConfigError(f"{where}: cannot be searched")
+        if not isinstance(spec, dict) or len(spec) != 1:
+            raise ConfigError(f"{where}: expected one of {{{', '.join(k + ': ...' for k in KINDS)}}}")
+        kind, values = next(iter(spec.items()))
+        if kind not in KINDS:
+            raise ConfigError(f"{where}: unknown distribution {kind!r} (use {', '.join(KINDS)})")
+        if not isinstance(values, list) or not values:
+            raise ConfigError(f"{where}: {kind} needs a non-empty list")
+        if kind != "grid":
+            if len(values) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
+                raise ConfigError(f"{where}: {kind} needs [low, high]")
+            if not values[0] < values[1]:
+                raise ConfigError(f"{where}: low must be below high (got {values})")
+            if kind == "loguniform" and values[0] <= 0:
+                raise ConfigError(f"{where}: loguniform needs low > 0")
+            probe = [values[0], values[1] - (1 if kind == "randint" else 0)]
+        else:
+            probe = values
+        for v in probe:  # every value must make a valid config
+            build_config({"algo": algo, **fixed, **selected, name: v}, source=where)
+        dims.append(Dimension(name, kind, tuple(values)))
+    build_config({"algo": algo, **fixed}, source=f"{src}: fixed")
+    return SearchSpace(algo=algo, fixed=dict(fixed), dimensions=dims, selected=dict(selected), source=src)
+
+
+def point_to_config(space: SearchSpace, point: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """The TrainConfig of one sampled point: algo, then fixed, then the point, then overrides."""
+    values = {"algo": space.algo, **space.fixed, **{k: _plain(v) for k, v in point.items()}, **(overrides or {})}
+    return build_config(values, source="trial")
+
+
+def _plain(v: Any) -> Any:
+    """numpy scalars from samplers -> Python numbers (pydantic and JSON want plain types)."""
+    if hasattr(v, "item"):
+        return v.item()
+    return v
