@@ -115,6 +115,113 @@ def train(
         console.print(f"summary written to {output}")
 
 
+@app.command()
+def tune(
+    algo: str = typer.Option(..., help="reinforce or actor-critic"),
+    search: str = typer.Option("random", help="random (the report's grids) or optuna (TPE)"),
+    space: Optional[Path] = typer.Option(None, "--space", help="search-space YAML [tune_configs/<algo>.yaml]"),
+    num_samples: int = typer.Option(10, "--num-samples", help="hyperparameter sets to try"),
+    repetitions: int = typer.Option(5, help="repetitions per set"),
+    budget: Optional[int] = typer.Option(None, help="training trajectories per repetition [10000]"),
+    validation_episodes: Optional[int] = typer.Option(None, "--validation-episodes", help="episodes per validation [1000]"),
+    seed: int = typer.Option(0, help="seeds the search and the repetitions (seed .. seed+repetitions-1)"),
+    max_concurrent: Optional[int] = typer.Option(None, "--max-concurrent", help="trials at once [cluster CPUs]"),
+    name: Optional[str] = typer.Option(None, help="sweep name (Tune's experiment dir) [<algo>-<search>-<time>]"),
+    experiment: Optional[str] = typer.Option(None, help="MLflow experiment [pgservice-tune-<algo>]"),
+    tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", help="MLflow tracking URI [sqlite under ./mlruns]"),
+    address: Optional[str] = typer.Option(None, help="existing Ray cluster (host:port or auto) [a local Ray]"),
+    storage: Optional[Path] = typer.Option(None, help="where Tune keeps its state [./tune_results]"),
+    resume: Optional[str] = typer.Option(None, help="continue the interrupted sweep of this name"),
+    confirm: int = typer.Option(0, help="retrain the winner on this many fresh seeds"),
+    checkpoint_seconds: float = typer.Option(20.0, "--checkpoint-seconds", help="trial checkpoint period"),
+    max_failures: int = typer.Option(2, "--max-failures", help="retries of a failed trial from its checkpoint"),
+    output: Optional[Path] = typer.Option(None, help="write the sweep table JSON here"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
+    log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+) -> None:
+    """Sweep hyperparameters on Ray Tune (random or Optuna), tracked as sweep -> trial -> repetition."""
+    import datetime
+
+    from pgservice.engine.envs import describe_env
+    from pgservice.orchestration.space import load_space
+    from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
+
+    if algo not in ALGOS:
+        _fail(f"--algo: {algo!r} is not one of {', '.join(ALGOS)}")
+    if search not in ("random", "optuna"):
+        _fail(f"--search: {search!r} is not one of random, optuna")
+    if num_samples < 1:
+        _fail(f"--num-samples: must be at least 1 (got {num_samples})")
+    if repetitions < 1:
+        _fail(f"--repetitions: must be at least 1 (got {repetitions})")
+    if confirm < 0:
+        _fail(f"--confirm: must be >= 0 (got {confirm})")
+    if max_concurrent is not None and max_concurrent < 1:
+        _fail(f"--max-concurrent: must be at least 1 (got {max_concurrent})")
+    output = check_output_path(output)
+    storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
+
+    from pgservice.orchestration import tuning
+
+    if resume is not None:
+        spec_file = storage / resume / tuning.SWEEP_FILE
+        if not spec_file.exists():
+            _fail(f"--resume: no sweep named {resume!r} in {storage}")
+        try:
+            fields = json.loads(spec_file.read_text())
+            spec = tuning.SweepSpec(**fields)
+        except (ValueError, TypeError) as err:
+            _fail(f"--resume: {spec_file} is corrupt ({type(err).__name__})")
+        check_reachable(spec.tracking_uri)
+        tuning.check_ray_address(address)
+    else:
+        file = space or _default_space_file(algo)
+        sp = load_space(file, algo)
+        overrides = {k: v for k, v in {"budget": budget, "validation_episodes": validation_episodes}.items() if v is not None}
+        from pgservice.orchestration.space import point_to_config
+
+        first = {d.name: d.values[0] for d in sp.dimensions}
+        cfg = point_to_config(sp, first, {**overrides, "repetitions": repetitions, "seed": seed})
+        describe_env(cfg.env)
+        uri = resolve_tracking_uri(tracking_uri)
+        check_reachable(uri)
+        tuning.check_ray_address(address)
+        try:
+            storage.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            _fail(f"--storage: cannot create {storage} ({err.strerror})")
+        if not os.access(storage, os.W_OK):
+            _fail(f"--storage: {storage} is not writable")
+        sweep_name = name or f"{algo}-{search}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
+        if (storage / sweep_name).exists():
+            _fail(f"--name: a sweep named {sweep_name!r} exists in {storage}; use --resume {sweep_name} or another name")
+        fields = dict(name=sweep_name, algo=algo, space_file=str(Path(file).resolve()), search=search,
+                      num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
+                      tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
+                      checkpoint_seconds=checkpoint_seconds, log_models=log_models, max_failures=max_failures,
+                      max_concurrent=max_concurrent, command=" ".join(sys.argv))
+        fields["sweep_run_id"] = tuning.create_sweep_run(fields, sp)
+        spec = tuning.SweepSpec(**fields)
+
+    console = Console()
+    console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
+                  f"state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at {spec.tracking_uri}")
+    tuning.run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
+                     console=console, output=output)
+    if output is not None:
+        console.print(f"sweep table written to {output}")
+
+
+def _default_space_file(algo: str) -> Path:
+    repo = Path(__file__).resolve().parents[1] / "tune_configs"
+    candidates = [Path.cwd() / "tune_configs", repo]
+    fname = "reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml"
+    for c in candidates:
+        if (c / fname).exists():
+            return c / fname
+    raise ConfigError(f"--space: no {fname} in ./tune_configs or {repo}; pass --space FILE")
+
+
 def main() -> None:
     """Entry point: one-line errors with exit status 2 for bad input, no tracebacks."""
     import logging

@@ -120,7 +120,8 @@ class MlflowReporter:
     @classmethod
     def start(cls, writer: TrackingWriter, experiment: str, config: TrainConfig, *, parent: str | None = None,
               run_name: str | None = None, tags: dict[str, str] | None = None, log_models: bool = True,
-              deferred: bool = False, kind: str = "set") -> MlflowReporter:
+              deferred: bool = False, kind: str = "set",
+              rep_tags: dict[str, str] | None = None) -> MlflowReporter:
         """Create the set's run (child of `parent`, a run id) and one nested run per repetition."""
         rep = cls(writer, config, log_models, deferred)
         params = config_params(config)
@@ -128,7 +129,7 @@ class MlflowReporter:
                     {"pgservice.kind": kind, **(tags or {})}, params)
         for i, seed in enumerate(config.seeds()):
             writer.send("create", f"rep{i}", experiment, "set", f"rep{i}-seed{seed}",
-                        {"pgservice.kind": "repetition", "repetition": str(i)},
+                        {"pgservice.kind": "repetition", "repetition": str(i), **(rep_tags or {})},
                         params | {"repetition_seed": str(seed), "repetition": str(i)})
         return rep
 

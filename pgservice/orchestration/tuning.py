@@ -1,0 +1,636 @@
+"""Sweeps on Ray Tune: one trial per hyperparameter set, its repetitions trained together.
+
+Ray stays in this module. A trial is `run_trial`: it builds the set's TrainConfig from the
+sampled point (space.point_to_config), runs the engine's Trainer step by step, reports the
+objective to Tune and checkpoints at update boundaries (weights, optimisers, sigma, random
+state, lifecycles and the MLflow run ids). MLflow runs are written from inside the trial to
+the configured tracking URI: sweep run (created by the driver) -> trial run -> one run per
+repetition, exactly as `pgservice train` logs them.
+
+Objective (reported to Tune as `objective`, mode max, and logged on every trial run):
+first the number of repetitions that passed validation, then the mean of their final
+validation returns:  objective = solved * 1e6 + mean_validation_return  (a set none of whose
+repetitions validated scores solved * 1e6 - 1e5). Returns on the supported envs stay far
+below 1e6 in magnitude, so the order is lexicographic.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+from urllib.parse import urlparse
+
+import numpy as np
+
+from pgservice.engine.config import ConfigError
+from pgservice.orchestration.space import SearchSpace, load_space, point_to_config
+
+SOLVED_WEIGHT = 1e6
+NO_VALIDATION_SCORE = -1e5
+SWEEP_FILE = "pgservice_sweep.json"
+CHECKPOINT_FILE = "trial.pt"
+
+
+# -- the objective ------------------------------------------------------------------------
+
+
+def objective_of(rows: list[dict[str, Any]]) -> tuple[float, int, float]:
+    """(objective, solved count, mean final validation return of solved reps or nan)."""
+    solved = [r for r in rows if r["status"] == "solved"]
+    vals = [r["validations"][-1] for r in solved]
+    mean_val = float(np.mean(vals)) if vals else float("nan")
+    score = len(solved) * SOLVED_WEIGHT + (mean_val if vals else NO_VALIDATION_SCORE)
+    return float(score), len(solved), mean_val
+
+
+# -- what a trial gets --------------------------------------------------------------------
+
+
+@dataclass
+class SweepSpec:
+    """Everything a trial needs besides its sampled point; saved beside Tune's state."""
+
+    name: str
+    algo: str
+    space_file: str
+    search: str
+    num_samples: int
+    seed: int
+    repetitions: int
+    overrides: dict[str, Any]
+    tracking_uri: str
+    experiment: str
+    sweep_run_id: str
+    storage: str
+    checkpoint_seconds: float = 20.0
+    log_models: bool = True
+    max_failures: int = 2
+    max_concurrent: int | None = None
+    command: str = ""
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def space(self) -> SearchSpace:
+        return load_space(Path(self.space_file), self.algo)
+
+    def trial_overrides(self) -> dict[str, Any]:
+        return {**self.overrides, "repetitions": self.repetitions, "seed": self.seed}
+
+
+def _save_trial_state(path: Path, state: dict[str, Any]) -> None:
+    import torch
+
+    torch.save(state, path)
+
+
+def load_trial_state(path: Path) -> dict[str, Any]:
+    """A trial checkpoint, loaded with weights_only=True (no arbitrary unpickling)."""
+    import torch
+
+    try:
+        return torch.load(path, weights_only=True)
+    except Exception as err:  # noqa: BLE001 - any failure means the checkpoint is unusable
+        raise ConfigError(f"checkpoint {path} is corrupt or unreadable ({type(err).__name__})") from None
+
+
+# -- the trial (runs in a Ray worker) ------------------------------------------------------
+
+
+_WRITERS: dict[str, Any] = {}
+
+
+def _shared_writer(tracking_uri: str):
+    """One tracking writer per worker process and URI, reused by the trials it runs."""
+    from pgservice.tracking.writer import TrackingWriter
+
+    writer = _WRITERS.get(tracking_uri)
+    if writer is None or writer.closed or not writer._process.is_alive():
+        writer = _WRITERS[tracking_uri] = TrackingWriter(tracking_uri)
+    return writer
+
+
+class _Events:
+    """Counts what the trainer reports, for Tune's intermediate results."""
+
+    def __init__(self) -> None:
+        self.episodes = 0
+
+    def on_update(self, event) -> None:
+        self.episodes += sum(len(r) for r in event.returns)
+
+    def on_validation(self, event) -> None:
+        pass
+
+    def on_finish(self, event) -> None:
+        pass
+
+
+def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
+    """The Tune trainable: one hyperparameter set, all repetitions in one Trainer."""
+    import ray
+    from ray import tune
+
+    from pgservice.engine.trainer import FanOutReporter, Trainer
+    from pgservice.tracking.mlflow_runs import MlflowReporter
+
+    sweep = SweepSpec(**spec)
+    space = sweep.space()
+    config = point_to_config(space, point, sweep.trial_overrides())
+    context = tune.get_context()
+    trial_id = context.get_trial_id()
+    node_id = ray.get_runtime_context().get_node_id()
+    writer = _shared_writer(sweep.tracking_uri)
+    events = _Events()
+    checkpoint = tune.get_checkpoint()
+    state = None
+    if checkpoint is not None:
+        with checkpoint.as_directory() as d:
+            state = load_trial_state(Path(d) / CHECKPOINT_FILE)
+    if state is None:
+        tracker = MlflowReporter.start(
+            writer, sweep.experiment, config, parent=sweep.sweep_run_id, run_name=f"trial-{trial_id}",
+            tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id, "pgservice.node_id": node_id},
+            log_models=sweep.log_models, deferred=True, kind="trial",
+            rep_tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id},
+        )
+        runs = tracker.commit()
+        trainer = Trainer(config, FanOutReporter([tracker, events]))
+    else:
+        runs = state["runs"]
+        trainer = Trainer(config, None)
+        trainer.load_state_dict(state["trainer"])
+        finished = set(trainer.results)
+        tracker = MlflowReporter.adopt(writer, config, runs, finished, log_models=sweep.log_models, deferred=True)
+        trainer.reporter = FanOutReporter([tracker, events])
+        events.episodes = state.get("episodes", 0)
+        restored_tags = {"pgservice.node_id": node_id, "pgservice.restored": str(state.get("restores", 0) + 1)}
+        tracker.queued.append(("tags", "set", restored_tags))
+    tracker.queued.append(("tags", "set", {"pgservice.node_id": node_id}))
+    restores = 0 if state is None else state.get("restores", 0) + 1
+
+    def report(final: bool) -> None:
+        rows = [r.as_dict() for r in trainer.ordered_results()]
+        score, solved, mean_val = objective_of(rows)
+        metrics = {
+            "objective": score,
+            "solved": solved,
+            "mean_validation_return": mean_val,
+            "finished_repetitions": len(rows),
+            "episodes": events.episodes,
+            "mlflow_run_id": runs["set"],
+            "node_id": node_id,
+            "done": final,
+        }
+        if final:
+            full = [r | {"mlflow_run_id": runs.get(f"rep{r.get('index', i)}")} for i, r in enumerate(rows)]
+            metrics["repetitions_json"] = json.dumps(full)
+            tracker.finish_set(rows, extra_metrics={"objective": score, "wall_seconds": trainer.elapsed},
+                               tags={"trial_id": trial_id})
+        tracker.queued.append(("metrics", "set", [("objective", score, int(time.time() * 1000), trainer.updates)]))
+        tracker.commit()  # MLflow now holds exactly what this checkpoint holds
+        d = Path(tempfile.mkdtemp(prefix="pgservice-ckpt-"))
+        _save_trial_state(d / CHECKPOINT_FILE, {"trainer": trainer.state_dict(), "runs": runs,
+                                                 "episodes": events.episodes, "restores": restores})
+        tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
+        shutil.rmtree(d, ignore_errors=True)
+
+    try:
+        last = time.monotonic()
+        while trainer.step():
+            if time.monotonic() - last >= sweep.checkpoint_seconds:
+                report(final=False)
+                last = time.monotonic()
+        report(final=True)
+    except BaseException:
+        # Mark the trial's runs FAILED; a retry from the checkpoint adopts them again.
+        try:
+            tracker.queued.clear()
+            for key in sorted(tracker.open):
+                writer.send("end", key, "FAILED")
+            writer.send("end", "set", "FAILED")
+            writer.barrier(timeout=60)
+        except Exception:  # noqa: BLE001 - the trial's own error is the one to surface
+            pass
+        raise
+    finally:
+        trainer.pool.close()
+
+
+# -- the driver ---------------------------------------------------------------------------
+
+
+def check_ray_address(address: str | None) -> None:
+    """Fail fast (one line, exit 2) when a given Ray address does not answer."""
+    if not address or address in ("auto", "local"):
+        return
+    if address.startswith("ray://"):
+        raise ConfigError("address: Ray Client (ray://) is deprecated; give the head's GCS address host:port")
+    parsed = urlparse(address if "://" in address else f"tcp://{address}")
+    try:
+        host, port = parsed.hostname, parsed.port or 6379
+    except ValueError:
+        raise ConfigError(f"address: {address!r} is not host:port") from None
+    if not host:
+        raise ConfigError(f"address: {address!r} is not host:port")
+    try:
+        with socket.create_connection((host, port), timeout=3):
+            pass
+    except OSError as err:
+        raise ConfigError(f"address: Ray cluster at {host}:{port} is unreachable ({err.strerror or err})") from None
+
+
+def init_ray(address: str | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
+    if address:
+        ray.init(address=address, **kwargs)
+    else:
+        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1", **kwargs)
+
+
+def ray_samplers(space: SearchSpace) -> dict[str, Any]:
+    from ray import tune
+
+    out = {}
+    for d in space.dimensions:
+        if d.kind == "grid":
+            out[d.name] = tune.choice(list(d.values))
+        elif d.kind == "uniform":
+            out[d.name] = tune.uniform(*d.values)
+        elif d.kind == "loguniform":
+            out[d.name] = tune.loguniform(*d.values)
+        elif d.kind == "randint":
+            out[d.name] = tune.randint(*d.values)
+    return out
+
+
+def search_algorithm(search: str, seed: int, max_concurrent: int):
+    from ray.tune.search import BasicVariantGenerator, ConcurrencyLimiter
+
+    if search == "random":
+        return BasicVariantGenerator(random_state=seed, max_concurrent=max_concurrent)
+    if search == "optuna":
+        import optuna
+        from ray.tune.search.optuna import OptunaSearch
+
+        sampler = optuna.samplers.TPESampler(seed=seed)
+        return ConcurrencyLimiter(OptunaSearch(sampler=sampler), max_concurrent=max_concurrent)
+    raise ConfigError(f"--search: {search!r} is not one of random, optuna")
+
+
+def git_sha() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, timeout=5,
+                              cwd=Path(__file__).resolve().parent).stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+class LiveTrials:
+    """A rich view of the sweep's trials, as a Tune callback (runs in the driver)."""
+
+    def __init__(self, space: SearchSpace, enabled: bool) -> None:
+        self.names = [d.name for d in space.dimensions]
+        self.rows: dict[str, dict[str, Any]] = {}
+        self.enabled = enabled
+        self.live = None
+
+    def callback(self):
+        from ray.tune import Callback
+
+        view = self
+
+        class _Callback(Callback):
+            def on_trial_start(self, iteration, trials, trial, **info):
+                view._set(trial, state="RUNNING")
+
+            def on_trial_result(self, iteration, trials, trial, result, **info):
+                view._set(trial, state="RUNNING", result=result)
+
+            def on_trial_complete(self, iteration, trials, trial, **info):
+                view._set(trial, state="TERMINATED", result=trial.last_result)
+
+            def on_trial_error(self, iteration, trials, trial, **info):
+                view._set(trial, state="ERROR", result=trial.last_result)
+
+        return _Callback()
+
+    def _set(self, trial, state: str, result: dict | None = None) -> None:
+        row = self.rows.setdefault(trial.trial_id, {"config": dict(trial.config)})
+        row["state"] = state
+        if result:
+            row.update({k: result.get(k) for k in ("solved", "mean_validation_return", "objective", "episodes")})
+        if self.live is not None:
+            self.live.update(self.table(), refresh=True)
+
+    def table(self):
+        from rich.table import Table
+
+        t = Table(title="pgservice tune: trials")
+        for col in ["trial", "state", *self.names, "solved", "mean val", "episodes"]:
+            t.add_column(col)
+        best = max((r.get("objective") or -1e18 for r in self.rows.values()), default=None)
+        for tid, r in self.rows.items():
+            cfg = r["config"]
+            mark = " *" if best is not None and r.get("objective") == best and best > -1e18 else ""
+            mv = r.get("mean_validation_return")
+            t.add_row(tid + mark, r["state"], *[str(cfg.get(n)) for n in self.names], str(r.get("solved", "-")),
+                      "-" if mv is None or mv != mv else f"{mv:.2f}", str(r.get("episodes", "-")))
+        return t
+
+    def __enter__(self):
+        if self.enabled:
+            from rich.console import Console
+            from rich.live import Live
+
+            self.live = Live(self.table(), console=Console(stderr=True), auto_refresh=False, transient=True)
+            self.live.__enter__()
+        return self
+
+    def __exit__(self, *exc):
+        if self.live is not None:
+            self.live.__exit__(*exc)
+            self.live = None
+
+
+def _tuner(spec: SweepSpec, space: SearchSpace, live: LiveTrials, restore: bool):
+    import ray
+    from ray import tune
+
+    trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
+    path = str(Path(spec.storage) / spec.name)
+    if restore:
+        return tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
+    max_concurrent = spec.max_concurrent or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    return tune.Tuner(
+        trainable,
+        param_space=ray_samplers(space),
+        tune_config=tune.TuneConfig(
+            metric="objective",
+            mode="max",
+            num_samples=spec.num_samples,
+            search_alg=search_algorithm(spec.search, spec.seed, max_concurrent),
+            reuse_actors=True,
+        ),
+        run_config=tune.RunConfig(
+            name=spec.name,
+            storage_path=spec.storage,
+            failure_config=tune.FailureConfig(max_failures=spec.max_failures),
+            checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+            callbacks=[live.callback()],
+            verbose=0,
+        ),
+    )
+
+
+def sweep_table(result_grid, space: SearchSpace) -> list[dict[str, Any]]:
+    """One entry per trial, sorted by the objective (best first)."""
+    entries = []
+    names = [d.name for d in space.dimensions]
+    for res in result_grid:
+        m = res.metrics or {}
+        reps = json.loads(m["repetitions_json"]) if m.get("repetitions_json") else []
+        params = {n: _plain(res.config.get(n)) for n in names}
+        entries.append(
+            {
+                "trial_id": m.get("trial_id") or _trial_id(res),
+                "params": params,
+                "status": "ERROR" if res.error else ("TERMINATED" if m.get("done") else "INCOMPLETE"),
+                "objective": m.get("objective"),
+                "solved": m.get("solved"),
+                "mean_validation_return": m.get("mean_validation_return"),
+                "repetitions": [
+                    {"seed": r["seed"], "status": r["status"], "reason": r["reason"],
+                     "validation_mean": (r["validations"][-1] if r["validations"] else None),
+                     "validations": r["validations"], "train_episodes": r["train_episodes"],
+                     "criterion_episodes": r.get("criterion_episodes"), "mlflow_run_id": r.get("mlflow_run_id")}
+                    for r in reps
+                ],
+                "mlflow_run_id": m.get("mlflow_run_id"),
+                "node_id": m.get("node_id"),
+                "error": str(res.error).splitlines()[0] if res.error else None,
+            }
+        )
+    entries.sort(key=lambda e: -(e["objective"] if e["objective"] is not None else -1e18))
+    return entries
+
+
+def _trial_id(res) -> str | None:
+    path = getattr(res, "path", None) or ""
+    return Path(path).name if path else None
+
+
+def _plain(v):
+    return v.item() if hasattr(v, "item") else v
+
+
+def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: int = 0, progress: bool = True,
+              console=None, output: Path | None = None) -> dict[str, Any]:
+    """Drive one sweep end to end; returns the summary written to --output."""
+    from mlflow import MlflowClient
+    from rich.console import Console
+
+    console = console or Console()
+    space = spec.space()
+    client = MlflowClient(spec.tracking_uri)
+    if not resume:
+        Path(spec.storage, spec.name).mkdir(parents=True, exist_ok=True)
+        Path(spec.storage, spec.name, SWEEP_FILE).write_text(json.dumps(asdict(spec), indent=2))
+    started = time.perf_counter()
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's own console output off: pgservice shows its view
+    init_ray(address)
+    live = LiveTrials(space, progress)
+    tuner = _tuner(spec, space, live, restore=resume)
+    status = "FAILED"
+    try:
+        with live:
+            grid = tuner.fit()
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        if status != "FINISHED":
+            _reconcile(client, spec, "KILLED" if status == "KILLED" else "FAILED")
+            client.set_terminated(spec.sweep_run_id, status)
+    wall = time.perf_counter() - started
+    entries = sweep_table(grid, space)
+    _reconcile(client, spec, "KILLED")
+    summary = {"sweep": spec.name, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
+               "space": space.describe(), "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
+               "trials": entries}
+    best = next((e for e in entries if e["status"] == "TERMINATED"), None)
+    if best is not None:
+        summary["best"] = {"trial_id": best["trial_id"], "params": best["params"], "objective": best["objective"]}
+        registered = register_best(client, spec, best)
+        if registered:
+            summary["registered_model"] = registered
+        if confirm:
+            summary["confirm"] = confirm_winner(spec, space, best, confirm, console)
+    _log_sweep_results(client, spec, entries, summary)
+    client.set_terminated(spec.sweep_run_id, "FINISHED")
+    console.print(results_table(entries, space))
+    summary = json_safe(summary)
+    if output is not None:
+        output.write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def json_safe(obj):
+    """NaN and inf become null, so the output is strict JSON."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
+def _reconcile(client, spec: SweepSpec, status: str) -> None:
+    """No run of the sweep stays RUNNING: end leftovers (killed workers) with status."""
+    exp = client.get_experiment_by_name(spec.experiment)
+    if exp is None:
+        return
+    runs = client.search_runs(
+        [exp.experiment_id],
+        filter_string=f"tags.`pgservice.sweep` = '{spec.sweep_run_id}' and attributes.status = 'RUNNING'",
+        max_results=5000,
+    )
+    for run in runs:
+        client.set_terminated(run.info.run_id, status)
+
+
+def register_best(client, spec: SweepSpec, best: dict[str, Any]) -> dict[str, Any] | None:
+    """Register the best trial's best repetition's actor as pgservice-<env>-<algo>."""
+    import mlflow
+
+    solved = [r for r in best["repetitions"] if r["status"] == "solved"] or best["repetitions"]
+    if not solved:
+        return None
+    rep = max(solved, key=lambda r: r["validation_mean"] if r["validation_mean"] is not None else -1e18)
+    run = client.get_run(rep["mlflow_run_id"])
+    uri = run.data.tags.get("model_uri.actor")
+    if not uri:
+        return None
+    env = spec.overrides.get("env") or space_env(spec)
+    name = f"pgservice-{env}-{spec.algo}"
+    mlflow.set_tracking_uri(spec.tracking_uri)
+    version = mlflow.register_model(uri, name, tags={"sweep": spec.name, "trial_id": str(best["trial_id"]),
+                                                     "repetition_run_id": rep["mlflow_run_id"]})
+    client.set_tag(spec.sweep_run_id, "registered_model", f"{name}/{version.version}")
+    return {"name": name, "version": str(version.version), "source": uri}
+
+
+def space_env(spec: SweepSpec) -> str:
+    return spec.space().fixed.get("env", "CartPole-v1")
+
+
+def confirm_winner(spec: SweepSpec, space: SearchSpace, best: dict[str, Any], n: int, console) -> dict[str, Any]:
+    """Retrain the winning set on n fresh seeds (after the search's) and log it beside its score."""
+    from pgservice.engine.trainer import FanOutReporter, Trainer
+    from pgservice.tracking.mlflow_runs import MlflowReporter
+    from pgservice.tracking.writer import TrackingWriter
+
+    overrides = {**spec.trial_overrides(), "repetitions": n, "seed": spec.seed + spec.repetitions}
+    config = point_to_config(space, best["params"], overrides)
+    writer = TrackingWriter(spec.tracking_uri)
+    tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id, run_name="confirm",
+                                   tags={"pgservice.sweep": spec.sweep_run_id}, kind="confirm",
+                                   rep_tags={"pgservice.sweep": spec.sweep_run_id}, log_models=spec.log_models)
+    results = Trainer(config, FanOutReporter([tracker])).run()
+    rows = [r.as_dict() for r in results]
+    score, solved, mean_val = objective_of(rows)
+    tracker.finish_set(rows, extra_metrics={"objective": score})
+    runs = writer.close()
+    from mlflow import MlflowClient
+
+    MlflowClient(spec.tracking_uri).log_batch(spec.sweep_run_id, metrics=_metrics({
+        "confirm_solved": solved, "confirm_repetitions": n,
+        "confirm_mean_validation_return": mean_val, "confirm_objective": score,
+        "search_best_objective": best["objective"],
+    }))
+    console.print(f"confirm: the winning set solved {solved}/{n} fresh seeds (mean validation {mean_val:.2f}); "
+                  f"in the search it solved {best['solved']}/{spec.repetitions}")
+    return {"seeds": config.seeds(), "solved": solved, "mean_validation_return": mean_val, "objective": score,
+            "mlflow_run_id": runs.get("set"), "repetitions": rows}
+
+
+def _metrics(values: dict[str, float]):
+    from mlflow.entities import Metric
+
+    ts = int(time.time() * 1000)
+    return [Metric(k, float(v), ts, 0) for k, v in values.items() if v is not None and v == v]
+
+
+def _log_sweep_results(client, spec: SweepSpec, entries: list[dict[str, Any]], summary: dict[str, Any]) -> None:
+    import pandas as pd
+
+    rows = []
+    for rank, e in enumerate(entries, 1):
+        rows.append({"rank": rank, "trial_id": e["trial_id"], **e["params"], "status": e["status"],
+                     "solved": e["solved"], "repetitions": len(e["repetitions"]),
+                     "mean_validation_return": e["mean_validation_return"], "objective": e["objective"],
+                     "mlflow_run_id": e["mlflow_run_id"]})
+    frame = pd.DataFrame(rows)
+    client.log_text(spec.sweep_run_id, frame.to_csv(index=False), "sweep_results.csv")
+    client.log_text(spec.sweep_run_id, json.dumps(json_safe(summary), indent=2, default=str), "sweep_results.json")
+    done = [e for e in entries if e["status"] == "TERMINATED"]
+    client.log_batch(spec.sweep_run_id, metrics=_metrics({
+        "trials": len(entries), "trials_completed": len(done),
+        "best_objective": done[0]["objective"] if done else None,
+        "best_solved": done[0]["solved"] if done else None,
+        "best_mean_validation_return": done[0]["mean_validation_return"] if done else None,
+        "wall_seconds": summary["wall_seconds"],
+    }))
+
+
+def results_table(entries: list[dict[str, Any]], space: SearchSpace):
+    from rich.table import Table
+
+    names = [d.name for d in space.dimensions]
+    t = Table(title="sets by objective (solved, then mean validation return) — the report's Tables 2-3")
+    for col in ["#", "trial", *names, "solved", "mean val", "per-repetition validation", "status"]:
+        t.add_column(col)
+    for i, e in enumerate(entries, 1):
+        reps = e["repetitions"]
+        per = " ".join("-" if r["validation_mean"] is None else f"{r['validation_mean']:.1f}" for r in reps)
+        mv = e["mean_validation_return"]
+        t.add_row(str(i), str(e["trial_id"]), *[str(e["params"][n]) for n in names],
+                  f"{e['solved']}/{len(reps)}" if reps else "-",
+                  "-" if mv is None or mv != mv else f"{mv:.2f}", per, e["status"])
+    return t
+
+
+def create_sweep_run(spec_fields: dict[str, Any], space: SearchSpace) -> str:
+    """The sweep's parent run: search, space, seed, git SHA and command."""
+    from mlflow import MlflowClient
+    from mlflow.entities import Param
+
+    from pgservice.tracking.mlflow_runs import ensure_experiment
+
+    uri = spec_fields["tracking_uri"]
+    client = MlflowClient(uri)
+    exp_id = ensure_experiment(uri, spec_fields["experiment"])
+    run = client.create_run(exp_id, run_name=f"sweep-{spec_fields['name']}", tags={
+        "pgservice.kind": "sweep", "pgservice.command": spec_fields.get("command", ""), "git_sha": git_sha(),
+        "sweep_name": spec_fields["name"],
+    })
+    params = {"search": spec_fields["search"], "seed": spec_fields["seed"], "algo": spec_fields["algo"],
+              "num_samples": spec_fields["num_samples"], "repetitions": spec_fields["repetitions"],
+              "space": json.dumps(space.describe()), "fixed": json.dumps(space.fixed),
+              "overrides": json.dumps(spec_fields["overrides"]), "space_file": spec_fields["space_file"],
+              "python": sys.version.split()[0]}
+    client.log_batch(run.info.run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])
+    return run.info.run_id

@@ -1,0 +1,177 @@
+"""`pgservice tune`: real sweeps on a local Ray, checked through MlflowClient."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pandas as pd
+import pytest
+import yaml
+
+from tests.conftest import run_cli
+
+pytestmark = pytest.mark.slow
+
+# A scaled-down protocol so trials validate within 200 episodes and last a few seconds.
+FAST_SPACE = {
+    "algo": "reinforce",
+    "fixed": {"budget": 200, "criterion": 20.0, "criterion_window": 20, "validation_episodes": 40,
+              "validation_threshold": 25.0},
+    "space": {"sigma": {"grid": [0.03, 0.15]}, "update_every": {"grid": [10, 20]}},
+}
+
+
+def write_space(path, **changes):
+    data = json.loads(json.dumps(FAST_SPACE))
+    data.update(changes)
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def client_for(cwd):
+    from mlflow import MlflowClient
+
+    return MlflowClient(f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
+
+
+def runs_by_kind(client, experiment):
+    exp = client.get_experiment_by_name(experiment)
+    runs = client.search_runs([exp.experiment_id], max_results=1000)
+    out = {}
+    for r in runs:
+        out.setdefault(r.data.tags.get("pgservice.kind"), []).append(r)
+    return out
+
+
+@pytest.fixture(scope="module")
+def random_sweep(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("sweep")
+    space = write_space(cwd / "space.yaml")
+    proc = run_cli(["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "3", "--repetitions", "2",
+                    "--seed", "5", "--name", "s1", "--experiment", "sweeps", "--no-progress", "--output", "out.json",
+                    "--checkpoint-seconds", "2"], cwd, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return cwd, json.loads((cwd / "out.json").read_text())
+
+
+def test_output_table_sorted_by_objective(random_sweep):
+    _, out = random_sweep
+    trials = out["trials"]
+    assert len(trials) == 3 and all(t["status"] == "TERMINATED" for t in trials)
+    objectives = [t["objective"] for t in trials]
+    assert objectives == sorted(objectives, reverse=True)
+    for t in trials:
+        assert t["params"]["sigma"] in (0.03, 0.15) and t["params"]["update_every"] in (10, 20)
+        assert [r["seed"] for r in t["repetitions"]] == [5, 6]  # common seeds across sets
+        solved = [r for r in t["repetitions"] if r["status"] == "solved"]
+        assert t["solved"] == len(solved)
+        expected = len(solved) * 1e6 + (sum(r["validations"][-1] for r in solved) / len(solved) if solved else -1e5)
+        assert t["objective"] == pytest.approx(expected)
+    assert out["best"]["trial_id"] == trials[0]["trial_id"]
+
+
+def test_mlflow_hierarchy_sweep_trial_repetition(random_sweep):
+    cwd, out = random_sweep
+    client = client_for(cwd)
+    kinds = runs_by_kind(client, "sweeps")
+    (sweep,) = kinds["sweep"]
+    assert sweep.info.run_id == out["mlflow_sweep_run_id"] and sweep.info.status == "FINISHED"
+    assert sweep.data.params["search"] == "random" and sweep.data.params["seed"] == "5"
+    assert json.loads(sweep.data.params["space"]) == {"sigma": {"grid": [0.03, 0.15]}, "update_every": {"grid": [10, 20]}}
+    assert len(sweep.data.tags["git_sha"]) >= 7 and "tune" in sweep.data.tags["pgservice.command"]
+    trials = kinds["trial"]
+    assert len(trials) == 3
+    by_id = {t.info.run_id: t for t in trials}
+    for entry in out["trials"]:
+        run = by_id[entry["mlflow_run_id"]]
+        assert run.info.status == "FINISHED"
+        assert run.data.tags["mlflow.parentRunId"] == sweep.info.run_id
+        assert run.data.tags["trial_id"] == entry["trial_id"]
+        assert float(run.data.params["sigma"]) == entry["params"]["sigma"]
+        assert run.data.metrics["objective"] == pytest.approx(entry["objective"])
+        assert run.data.metrics["solved_count"] == entry["solved"]
+        for rep in entry["repetitions"]:
+            r = client.get_run(rep["mlflow_run_id"])
+            assert r.data.tags["mlflow.parentRunId"] == run.info.run_id
+            assert r.info.status == "FINISHED" and r.data.tags["status"] == rep["status"]
+            hist = client.get_metric_history(r.info.run_id, "train_return")
+            assert sorted(m.step for m in hist) == list(range(rep["train_episodes"]))
+            if rep["validations"]:
+                names = {a.path for a in client.list_artifacts(r.info.run_id, "validation")}
+                assert "validation/attempt_1_hist.png" in names
+    assert len(kinds["repetition"]) == 6
+
+
+def test_sweep_csv_artifact_and_registered_model(random_sweep, tmp_path):
+    cwd, out = random_sweep
+    client = client_for(cwd)
+    path = client.download_artifacts(out["mlflow_sweep_run_id"], "sweep_results.csv", str(tmp_path))
+    frame = pd.read_csv(path)
+    assert list(frame["trial_id"]) == [t["trial_id"] for t in out["trials"]]
+    assert list(frame["objective"]) == pytest.approx([t["objective"] for t in out["trials"]])
+    name = "pgservice-CartPole-v1-reinforce"
+    assert out["registered_model"]["name"] == name
+    versions = client.search_model_versions(f"name = '{name}'")
+    assert len(versions) == 1
+    best_reps = {r["mlflow_run_id"] for r in out["trials"][0]["repetitions"]}
+    assert versions[0].tags["repetition_run_id"] in best_reps
+
+
+def test_optuna_sweep(tmp_path):
+    space = write_space(tmp_path / "space.yaml")
+    proc = run_cli(["tune", "--algo", "reinforce", "--search", "optuna", "--space", str(space), "--num-samples", "3",
+                    "--repetitions", "1", "--name", "o1", "--no-progress", "--output", "out.json",
+                    "--no-log-models", "--confirm", "1"], tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["search"] == "optuna" and len(out["trials"]) == 3
+    assert all(t["status"] == "TERMINATED" for t in out["trials"])
+    assert out["confirm"]["seeds"] == [1]  # fresh: after the search's seed 0
+    client = client_for(tmp_path)
+    kinds = runs_by_kind(client, "pgservice-tune-reinforce")
+    assert kinds["sweep"][0].data.params["search"] == "optuna"
+    assert "confirm_solved" in client.get_run(out["mlflow_sweep_run_id"]).data.metrics
+    assert len(kinds["confirm"]) == 1 and kinds["confirm"][0].info.status == "FINISHED"
+
+
+def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
+    space = write_space(tmp_path / "space.yaml", fixed={**FAST_SPACE["fixed"], "budget": 1500})
+    args = ["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "4", "--repetitions", "2",
+            "--name", "r1", "--no-progress", "--checkpoint-seconds", "1", "--max-concurrent", "2", "--no-log-models"]
+    env = {**os.environ, "PGSERVICE_HOME": str(tmp_path)}
+    driver = subprocess.Popen([sys.executable, "-m", "pgservice", *args], cwd=tmp_path, env=env,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+    client = client_for(tmp_path)
+    deadline = time.time() + 300
+    while time.time() < deadline:  # kill once trials have checkpointed real progress
+        time.sleep(2)
+        try:
+            kinds = runs_by_kind(client, "pgservice-tune-reinforce")
+        except Exception:  # noqa: BLE001 - the store may not exist yet
+            continue
+        reps = kinds.get("repetition", [])
+        if reps and any(client.get_metric_history(r.info.run_id, "train_return") for r in reps):
+            break
+    assert driver.poll() is None, driver.stderr.read().decode()[-3000:]
+    os.killpg(driver.pid, signal.SIGKILL)
+    driver.wait()
+    time.sleep(3)
+    proc = run_cli(["tune", "--algo", "reinforce", "--resume", "r1", "--no-progress", "--output", "out.json"],
+                   tmp_path, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert len(out["trials"]) == 4 and all(t["status"] == "TERMINATED" for t in out["trials"])
+    kinds = runs_by_kind(client, "pgservice-tune-reinforce")
+    assert len(kinds["sweep"]) == 1
+    assert len(kinds["trial"]) == 4, [r.data.tags.get("trial_id") for r in kinds["trial"]]
+    assert len({r.data.tags["trial_id"] for r in kinds["trial"]}) == 4
+    assert len(kinds["repetition"]) == 8
+    everything = [r for group in kinds.values() for r in group]
+    assert all(r.info.status == "FINISHED" for r in everything), [(r.info.run_name, r.info.status) for r in everything]
+    for t in out["trials"]:  # resumed trials continued in the same runs: one entry per episode
+        for rep in t["repetitions"]:
+            steps = [m.step for m in client.get_metric_history(rep["mlflow_run_id"], "train_return")]
+            assert sorted(steps) == list(range(rep["train_episodes"]))
