@@ -155,6 +155,8 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
         with checkpoint.as_directory() as d:
             state = load_trial_state(Path(d) / CHECKPOINT_FILE)
     if state is None:
+        # A trial restarting without a checkpoint replaces any runs an earlier attempt left.
+        writer.send("purge", sweep.experiment, {"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id})
         tracker = MlflowReporter.start(
             writer, sweep.experiment, config, parent=sweep.sweep_run_id, run_name=f"trial-{trial_id}",
             tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id, "pgservice.node_id": node_id},
@@ -169,6 +171,10 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
         trainer.load_state_dict(state["trainer"])
         finished = set(trainer.results)
         tracker = MlflowReporter.adopt(writer, config, runs, finished, log_models=sweep.log_models, deferred=True)
+        writer.barrier()
+        committed = int(writer.info.get("set", {}).get("pgservice.committed_update", "0"))
+        tracker.skip_until_update = committed
+        tracker.current_update = trainer.updates
         trainer.reporter = FanOutReporter([tracker, events])
         events.episodes = state.get("episodes", 0)
         restored_tags = {"pgservice.node_id": node_id, "pgservice.restored": str(state.get("restores", 0) + 1)}
@@ -186,8 +192,8 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
             "finished_repetitions": len(rows),
             "episodes": events.episodes,
             "mlflow_run_id": runs["set"],
-            "node_id": node_id,
-            "done": final,
+            "pgservice_node_id": node_id,
+            "complete": final,
         }
         if final:
             full = [r | {"mlflow_run_id": runs.get(f"rep{r.get('index', i)}")} for i, r in enumerate(rows)]
@@ -209,13 +215,17 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
                 report(final=False)
                 last = time.monotonic()
         report(final=True)
-    except BaseException:
-        # Mark the trial's runs FAILED; a retry from the checkpoint adopts them again.
+    except BaseException as err:
+        # Mark the trial's runs FAILED (KILLED when Tune stops the trial); a retry from the
+        # checkpoint adopts them again.
+        stopped = isinstance(err, (StopIteration, KeyboardInterrupt)) or (
+            isinstance(err, SystemExit) and err.code in (0, None))
+        status = "KILLED" if stopped else "FAILED"
         try:
             tracker.queued.clear()
             for key in sorted(tracker.open):
-                writer.send("end", key, "FAILED")
-            writer.send("end", "set", "FAILED")
+                writer.send("end", key, status)
+            writer.send("end", "set", status)
             writer.barrier(timeout=60)
         except Exception:  # noqa: BLE001 - the trial's own error is the one to surface
             pass
@@ -406,7 +416,7 @@ def sweep_table(result_grid, space: SearchSpace) -> list[dict[str, Any]]:
             {
                 "trial_id": m.get("trial_id") or _trial_id(res),
                 "params": params,
-                "status": "ERROR" if res.error else ("TERMINATED" if m.get("done") else "INCOMPLETE"),
+                "status": "ERROR" if res.error else ("TERMINATED" if m.get("complete") else "INCOMPLETE"),
                 "objective": m.get("objective"),
                 "solved": m.get("solved"),
                 "mean_validation_return": m.get("mean_validation_return"),
@@ -418,7 +428,7 @@ def sweep_table(result_grid, space: SearchSpace) -> list[dict[str, Any]]:
                     for r in reps
                 ],
                 "mlflow_run_id": m.get("mlflow_run_id"),
-                "node_id": m.get("node_id"),
+                "node_id": m.get("pgservice_node_id"),
                 "error": str(res.error).splitlines()[0] if res.error else None,
             }
         )

@@ -115,6 +115,10 @@ class MlflowReporter:
         self.queued: list[tuple] = []
         self.open = set(self.keys)
         self.seconds = 0.0  # time the trainer's process spent in this reporter
+        # A restored trial replays updates that MLflow may already hold (committed after the
+        # checkpoint it restored from): events up to this update are not sent again.
+        self.skip_until_update = 0
+        self.current_update = 0
 
     # -- opening the run tree ---------------------------------------------------------------
     @classmethod
@@ -149,6 +153,9 @@ class MlflowReporter:
 
     # -- Reporter ---------------------------------------------------------------------------
     def on_update(self, event: UpdateEvent) -> None:
+        self.current_update = event.update
+        if event.update <= self.skip_until_update:
+            return
         started = time.perf_counter()
         ts = now_ms()
         for j, i in enumerate(event.rows):
@@ -172,6 +179,8 @@ class MlflowReporter:
         self.seconds += time.perf_counter() - started
 
     def on_validation(self, event: ValidationEvent) -> None:
+        if self.current_update <= self.skip_until_update:
+            return
         started = time.perf_counter()
         key = self.keys[event.index]
         ts = now_ms()
@@ -195,6 +204,12 @@ class MlflowReporter:
         self.seconds += time.perf_counter() - started
 
     def on_finish(self, event: FinishEvent) -> None:
+        if self.current_update <= self.skip_until_update:
+            # MLflow holds this finish already; adopt() had marked the run RUNNING again.
+            key = self.keys[event.result.index]
+            self._emit("end", key, "FINISHED")
+            self.open.discard(key)
+            return
         started = time.perf_counter()
         result = event.result
         key = self.keys[result.index]
@@ -226,6 +241,8 @@ class MlflowReporter:
         """Send everything held back and wait until it is written; the key -> run id map."""
         for key in self.keys:
             self._flush(key)
+        if self.deferred:
+            self.queued.append(("tags", "set", {"pgservice.committed_update": str(self.current_update)}))
         for op in self.queued:
             self.writer.send(*op)
         self.queued.clear()

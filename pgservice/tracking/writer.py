@@ -41,6 +41,7 @@ class TrackingWriter:
         self._process.start()
         self._barriers = 0
         self.closed = False
+        self.info: dict[str, dict[str, str]] = {}  # per key: what adopt read from the run
 
     def send(self, *op: Any) -> None:
         self._inbox.put(op)
@@ -52,7 +53,8 @@ class TrackingWriter:
         self.send("barrier", token)
         while True:
             kind, got, runs, errors = self._receive(timeout)
-            if kind == "barrier" and got == token:
+            if kind == "barrier" and got[0] == token:
+                self.info = got[1]
                 if errors:
                     raise TrackingError(errors[0])
                 return runs
@@ -126,7 +128,7 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int) -> None:
             outbox.put(("stopped", None, dict(handler.runs), list(handler.errors)))
             return
         if kind == "barrier":
-            outbox.put(("barrier", op[1], dict(handler.runs), list(handler.errors)))
+            outbox.put(("barrier", (op[1], dict(handler.info)), dict(handler.runs), list(handler.errors)))
             continue
         try:
             getattr(handler, f"op_{kind}")(*op[1:])
@@ -146,6 +148,7 @@ class _Handler:
         self.uri = tracking_uri
         self.client = MlflowClient(tracking_uri)
         self.runs: dict[str, str] = {}
+        self.info: dict[str, dict[str, str]] = {}
         self.experiments: dict[str, str] = {}
         self.errors: list[str] = []
 
@@ -172,7 +175,15 @@ class _Handler:
     def op_adopt(self, key: str, run_id: str) -> None:
         """Continue in an existing run (a resumed trial): mark it RUNNING again."""
         self.runs[key] = run_id
+        run = self.client.get_run(run_id)
+        self.info[key] = {k: v for k, v in run.data.tags.items() if k.startswith("pgservice.")}
         self.client.update_run(run_id, status="RUNNING")
+
+    def op_purge(self, experiment: str, tags: dict[str, str]) -> None:
+        """Delete the runs carrying all these tags (a trial restarting from scratch replaces them)."""
+        query = " and ".join(f"tags.`{k}` = '{v}'" for k, v in tags.items())
+        for run in self.client.search_runs([self._experiment(experiment)], filter_string=query, max_results=10000):
+            self.client.delete_run(run.info.run_id)
 
     def op_known(self, key: str, run_id: str) -> None:
         """Name an existing run that stays as it is (a finished repetition of a restored trial)."""
