@@ -200,6 +200,8 @@ def tune(
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
                       checkpoint_seconds=checkpoint_seconds, log_models=log_models, max_failures=max_failures,
                       max_concurrent=max_concurrent, command=" ".join(sys.argv))
+        if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
+            fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}
         fields["sweep_run_id"] = tuning.create_sweep_run(fields, sp)
         spec = tuning.SweepSpec(**fields)
 

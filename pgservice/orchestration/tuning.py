@@ -135,6 +135,7 @@ class _Events:
 
 def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
     """The Tune trainable: one hyperparameter set, all repetitions in one Trainer."""
+    entered = time.perf_counter()
     import ray
     from ray import tune
 
@@ -194,6 +195,8 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
             "mlflow_run_id": runs["set"],
             "pgservice_node_id": node_id,
             "complete": final,
+            "trainer_seconds": trainer.elapsed,
+            "setup_seconds": setup_seconds,
         }
         if final:
             full = [r | {"mlflow_run_id": runs.get(f"rep{r.get('index', i)}")} for i, r in enumerate(rows)]
@@ -208,9 +211,12 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
         tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
         shutil.rmtree(d, ignore_errors=True)
 
+    fault = _Fault(sweep.extra.get("fault"), first_attempt=state is None)
+    setup_seconds = time.perf_counter() - entered
     try:
         last = time.monotonic()
         while trainer.step():
+            fault.maybe(trainer.updates)
             if time.monotonic() - last >= sweep.checkpoint_seconds:
                 report(final=False)
                 last = time.monotonic()
@@ -232,6 +238,29 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
         raise
     finally:
         trainer.pool.close()
+
+
+class _Fault:
+    """Fault injection for the reliability tests: PGSERVICE_FAULT=raise:N or kill:N.
+
+    The driver copies the variable into the sweep spec; a trial's first attempt then raises
+    (or SIGKILLs its own worker process) after N updates. Restored attempts run clean.
+    """
+
+    def __init__(self, spec: str | None, first_attempt: bool) -> None:
+        self.kind, self.after = None, 0
+        if spec and first_attempt:
+            kind, _, n = spec.partition(":")
+            self.kind, self.after = kind, int(n or 1)
+
+    def maybe(self, updates: int) -> None:
+        if self.kind is None or updates < self.after:
+            return
+        if self.kind == "kill":
+            import signal
+
+            os.kill(os.getpid(), signal.SIGKILL)
+        raise RuntimeError(f"injected fault after {updates} updates")
 
 
 # -- the driver ---------------------------------------------------------------------------
@@ -610,16 +639,16 @@ def results_table(entries: list[dict[str, Any]], space: SearchSpace):
     from rich.table import Table
 
     names = [d.name for d in space.dimensions]
-    t = Table(title="sets by objective (solved, then mean validation return) — the report's Tables 2-3")
-    for col in ["#", "trial", *names, "solved", "mean val", "per-repetition validation", "status"]:
+    short = {"update_every": "f", "depth": "n"}
+    t = Table(title="sets by objective: validated repetitions, then mean validation return")
+    for col in ["#", "trial", *[short.get(n, n) for n in names], "solved", "mean val", "status"]:
         t.add_column(col)
     for i, e in enumerate(entries, 1):
         reps = e["repetitions"]
-        per = " ".join("-" if r["validation_mean"] is None else f"{r['validation_mean']:.1f}" for r in reps)
         mv = e["mean_validation_return"]
-        t.add_row(str(i), str(e["trial_id"]), *[str(e["params"][n]) for n in names],
+        t.add_row(str(i), str(e["trial_id"]).split("_")[-1], *[str(e["params"][n]) for n in names],
                   f"{e['solved']}/{len(reps)}" if reps else "-",
-                  "-" if mv is None or mv != mv else f"{mv:.2f}", per, e["status"])
+                  "-" if mv is None or mv != mv else f"{mv:.2f}", e["status"])
     return t
 
 

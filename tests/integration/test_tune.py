@@ -175,3 +175,41 @@ def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
         for rep in t["repetitions"]:
             steps = [m.step for m in client.get_metric_history(rep["mlflow_run_id"], "train_return")]
             assert sorted(steps) == list(range(rep["train_episodes"]))
+
+
+def test_failed_trial_shows_failed_and_a_retried_trial_matches_an_uninterrupted_run(tmp_path):
+    """A trial that raises ends ERROR with its runs FAILED; with retries it resumes from its
+    checkpoint in the same runs and ends with the numbers of an uninterrupted run."""
+    space = write_space(tmp_path / "space.yaml", space={"sigma": {"grid": [0.03]}})
+    base = ["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "1", "--repetitions", "2",
+            "--no-progress", "--checkpoint-seconds", "0", "--no-log-models", "--output"]
+    clean = run_cli([*base, "clean.json", "--name", "clean", "--experiment", "clean"], tmp_path, timeout=900)
+    assert clean.returncode == 0, clean.stderr[-3000:]
+    failing = run_cli([*base, "fail.json", "--name", "fail", "--experiment", "fail", "--max-failures", "0"], tmp_path,
+                      timeout=900, env={"PGSERVICE_FAULT": "raise:5"})
+    assert failing.returncode == 0, failing.stderr[-3000:]
+    retried = run_cli([*base, "retry.json", "--name", "retry", "--experiment", "retry", "--max-failures", "1"],
+                      tmp_path, timeout=900, env={"PGSERVICE_FAULT": "kill:5"})
+    assert retried.returncode == 0, retried.stderr[-3000:]
+    client = client_for(tmp_path)
+    fail = json.loads((tmp_path / "fail.json").read_text())
+    assert fail["trials"][0]["status"] == "ERROR"
+    kinds = runs_by_kind(client, "fail")
+    assert [r.info.status for r in kinds["trial"]] == ["FAILED"]
+    assert sorted(r.info.status for r in kinds["repetition"]) == ["FAILED", "FAILED"]
+    assert kinds["sweep"][0].info.status == "FINISHED"
+
+    def numbers(name):
+        out = json.loads((tmp_path / name).read_text())
+        return [{k: r[k] for k in ("seed", "status", "reason", "validations", "train_episodes")}
+                for r in out["trials"][0]["repetitions"]]
+
+    assert numbers("retry.json") == numbers("clean.json")
+    kinds = runs_by_kind(client, "retry")
+    assert len(kinds["trial"]) == 1 and len(kinds["repetition"]) == 2
+    assert all(r.info.status == "FINISHED" for g in kinds.values() for r in g)
+    assert kinds["trial"][0].data.tags.get("pgservice.restored") == "1"
+    retry = json.loads((tmp_path / "retry.json").read_text())
+    for rep in retry["trials"][0]["repetitions"]:
+        steps = [m.step for m in client.get_metric_history(rep["mlflow_run_id"], "train_return")]
+        assert sorted(steps) == list(range(rep["train_episodes"]))

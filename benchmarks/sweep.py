@@ -1,0 +1,114 @@
+"""Sweep benchmarks: a full default sweep's wall time, and Ray Tune's overhead.
+
+    python benchmarks/sweep.py sweep --algo reinforce            # 10 sets x 5 reps, full protocol
+    python benchmarks/sweep.py overhead --algo reinforce --num-samples 4 --budget 3000
+
+`sweep` runs `pgservice tune --algo ALGO` with the defaults in a scratch directory and
+reports its wall time and per-trial figures. `overhead` runs a sweep with one trial at a
+time, then the same sets one after another with `pgservice train` (one process per set, as
+a user would without Ray), and compares: Ray's cost is the difference in wall time, and per
+trial Tune's time minus the engine's own time (setup, commits, checkpoints, reports).
+Prints a table and a JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def pgservice(args: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
+    env = {**os.environ, "PGSERVICE_HOME": str(cwd)}
+    started = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pgservice", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        sys.exit(f"pgservice {' '.join(args)} failed:\n{proc.stderr[-3000:]}")
+    return wall, proc
+
+
+def trial_times(storage: Path, name: str) -> list[dict]:
+    """Tune's view of each trial: its last result (time_total_s, trainer_seconds, ...)."""
+    out = []
+    for d in sorted((storage / name).glob("run_trial_*")):
+        lines = (d / "result.json").read_text().splitlines()
+        if lines:
+            first, last = json.loads(lines[0]), json.loads(lines[-1])
+            out.append({"trial_id": last["trial_id"], "time_total_s": last["time_total_s"],
+                        "trainer_seconds": last["trainer_seconds"], "setup_seconds": last["setup_seconds"],
+                        "first_report_s": first["time_total_s"], "reports": len(lines)})
+    return out
+
+
+def sweep(args) -> dict:
+    cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
+    cmd = ["tune", "--algo", args.algo, "--name", "bench", "--no-progress", "--output", "out.json", "--seed", str(args.seed)]
+    wall, _ = pgservice(cmd, cwd)
+    out = json.loads((cwd / "out.json").read_text())
+    trials = trial_times(cwd / "tune_results", "bench")
+    return {
+        "benchmark": "sweep", "algo": args.algo, "wall_seconds": round(wall, 1),
+        "sets": len(out["trials"]), "repetitions": len(out["trials"][0]["repetitions"]),
+        "sets_fully_validated": sum(t["solved"] == len(t["repetitions"]) for t in out["trials"]),
+        "best": out["best"], "table": [(t["params"], t["solved"], t["mean_validation_return"]) for t in out["trials"]],
+        "trial_seconds": [round(t["time_total_s"], 1) for t in trials],
+        "trial_overhead_seconds": [round(t["time_total_s"] - t["trainer_seconds"], 2) for t in trials],
+        "trial_setup_seconds": [round(t["setup_seconds"], 2) for t in trials],
+        "scratch": str(cwd),
+    }
+
+
+def overhead(args) -> dict:
+    cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
+    cmd = ["tune", "--algo", args.algo, "--name", "ovh", "--no-progress", "--output", "out.json", "--seed", str(args.seed),
+           "--num-samples", str(args.num_samples), "--budget", str(args.budget), "--max-concurrent", "1"]
+    tune_wall, _ = pgservice(cmd, cwd)
+    out = json.loads((cwd / "out.json").read_text())
+    trials = trial_times(cwd / "tune_results", "ovh")
+    train_walls = []
+    for i, t in enumerate(out["trials"]):
+        flags = []
+        for k, v in t["params"].items():
+            flags += [f"--{k.replace('_', '-')}", str(v)]
+        wall, _ = pgservice(["train", "--algo", args.algo, *flags, "--budget", str(args.budget), "--seed", str(args.seed),
+                             "--repetitions", str(len(t["repetitions"])), "--no-progress",
+                             "--experiment", f"ovh-train-{i}"], cwd)
+        train_walls.append(wall)
+    total_train = sum(train_walls)
+    return {
+        "benchmark": "overhead", "algo": args.algo, "sets": len(out["trials"]), "budget": args.budget,
+        "tune_wall_seconds": round(tune_wall, 1), "train_walls_seconds": [round(w, 1) for w in train_walls],
+        "train_total_seconds": round(total_train, 1),
+        "ray_overhead_ratio": round(tune_wall / total_train - 1.0, 4),
+        "trial_seconds": [round(t["time_total_s"], 1) for t in trials],
+        "trial_overhead_seconds": [round(t["time_total_s"] - t["trainer_seconds"], 2) for t in trials],
+        "trial_setup_seconds": [round(t["setup_seconds"], 2) for t in trials],
+        "first_report_seconds": [round(t["first_report_s"], 2) for t in trials],
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mode", choices=["sweep", "overhead"])
+    ap.add_argument("--algo", default="reinforce", choices=["reinforce", "actor-critic"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--num-samples", type=int, default=4)
+    ap.add_argument("--budget", type=int, default=3000)
+    args = ap.parse_args()
+    result = sweep(args) if args.mode == "sweep" else overhead(args)
+    for k, v in result.items():
+        if k != "table":
+            print(f"{k:<28} {v}")
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
