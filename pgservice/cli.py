@@ -202,7 +202,7 @@ def tune(
                       max_concurrent=max_concurrent, command=" ".join(sys.argv))
         if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
             fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}
-        fields["sweep_run_id"] = tuning.create_sweep_run(fields, sp)
+        fields["sweep_run_id"] = tuning.create_sweep_run(fields, sp.describe(), sp.fixed)
         spec = tuning.SweepSpec(**fields)
 
     console = Console()
@@ -212,6 +212,105 @@ def tune(
                      console=console, output=output)
     if output is not None:
         console.print(f"sweep table written to {output}")
+
+
+@app.command("reproduce-ablation")
+def reproduce_ablation(
+    config: Optional[Path] = typer.Option(None, "--config", help="ablation YAML [tune_configs/ablation.yaml]"),
+    repetitions: Optional[int] = typer.Option(None, help="repetitions per variant [the file's, 20]"),
+    budget: Optional[int] = typer.Option(None, help="training trajectories per repetition [10000]"),
+    seed: int = typer.Option(0, help="seed of the first repetition"),
+    tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", help="MLflow tracking URI [sqlite under ./mlruns]"),
+    experiment: str = typer.Option("pgservice-ablation", help="MLflow experiment"),
+    address: Optional[str] = typer.Option(None, help="existing Ray cluster (host:port or auto) [a local Ray]"),
+    storage: Optional[Path] = typer.Option(None, help="where Tune keeps its state [./tune_results]"),
+    name: Optional[str] = typer.Option(None, help="ablation name (Tune's experiment dir) [ablation-<time>]"),
+    output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="report directory [reports/<experiment>/]"),
+    max_concurrent: Optional[int] = typer.Option(None, "--max-concurrent", help="variants trained at once [cluster CPUs]"),
+    progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
+    log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+) -> None:
+    """Train the four ablation variants (report §3) as Tune trials, then write the report."""
+    import datetime
+
+    from pgservice.engine.envs import describe_env
+    from pgservice.orchestration import tuning
+    from pgservice.orchestration.ablation import load_ablation
+    from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
+
+    file = config or _repo_file("ablation.yaml")
+    plan = load_ablation(file)
+    reps = repetitions if repetitions is not None else plan.repetitions
+    if reps < 1:
+        _fail(f"--repetitions: must be at least 1 (got {reps})")
+    overrides = {k: v for k, v in {"budget": budget}.items() if v is not None}
+    for variant in plan.variants:
+        cfg = plan.config(variant, {**overrides, "repetitions": reps, "seed": seed})
+    describe_env(cfg.env)
+    uri = resolve_tracking_uri(tracking_uri)
+    check_reachable(uri)
+    tuning.check_ray_address(address)
+    storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
+    out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
+    for path, flag in ((storage, "--storage"), (out_dir, "--output-dir")):
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            _fail(f"{flag}: cannot create {path} ({err.strerror})")
+        if not os.access(path, os.W_OK):
+            _fail(f"{flag}: {path} is not writable")
+    ablation_name = name or f"ablation-{datetime.datetime.now():%Y%m%d-%H%M%S}"
+    if (storage / ablation_name).exists():
+        _fail(f"--name: {ablation_name!r} exists in {storage}")
+    fields = dict(name=ablation_name, algo="ablation", space_file=str(Path(file).resolve()), search="random",
+                  num_samples=1, seed=seed, repetitions=reps, overrides=overrides, tracking_uri=uri,
+                  experiment=experiment, storage=str(storage), log_models=log_models, max_concurrent=max_concurrent,
+                  command=" ".join(sys.argv), kind="ablation")
+    fields["sweep_run_id"] = tuning.create_sweep_run(fields, plan.variants, plan.fixed)
+    spec = tuning.SweepSpec(**fields)
+    console = Console()
+    console.print(f"ablation {spec.name!r}: {len(plan.variants)} variants x {reps} repetitions, "
+                  f"MLflow run {spec.sweep_run_id} at {uri}")
+    tuning.run_sweep(spec, address=address, resume=False, progress=progress, console=console,
+                     output=out_dir / "ablation_trials.json")
+    from pgservice.reporting.report import build_report
+
+    result = build_report(uri, experiment, out_dir, run_id=spec.sweep_run_id)
+    _print_report(console, result)
+
+
+@app.command()
+def report(
+    experiment: str = typer.Option(..., help="MLflow experiment holding a sweep or an ablation"),
+    run_id: Optional[str] = typer.Option(None, "--run-id", help="the sweep/ablation run [the newest]"),
+    tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", help="MLflow tracking URI [sqlite under ./mlruns]"),
+    output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="report directory [reports/<experiment>/]"),
+) -> None:
+    """Build the report (tables, figures, claims tested) of a sweep or ablation from MLflow."""
+    from pgservice.reporting.report import build_report
+    from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
+
+    uri = resolve_tracking_uri(tracking_uri)
+    if tracking_uri is None and not (embedded_root() / "mlflow.db").exists():
+        _fail(f"--experiment: no MLflow store at {embedded_root()} (pass --tracking-uri)")
+    check_reachable(uri)
+    out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
+    result = build_report(uri, experiment, out_dir, run_id=run_id)
+    _print_report(Console(), result)
+
+
+def _print_report(console, result) -> None:
+    console.print(f"report written to {result['dir']}/report.md ({result['json']}, {len(result['files'])} figures)")
+    for claim in result["data"].get("claims", []):
+        console.print(f"- {claim['words']}")
+
+
+def _repo_file(name: str) -> Path:
+    repo = Path(__file__).resolve().parents[1] / "tune_configs"
+    for c in (Path.cwd() / "tune_configs", repo):
+        if (c / name).exists():
+            return c / name
+    raise ConfigError(f"--config: no {name} in ./tune_configs or {repo}; pass --config FILE")
 
 
 def _default_space_file(algo: str) -> Path:

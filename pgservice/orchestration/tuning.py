@@ -77,9 +77,25 @@ class SweepSpec:
     max_concurrent: int | None = None
     command: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
+    kind: str = "sweep"  # or "ablation": space_file is an ablation plan, one trial per variant
 
     def space(self) -> SearchSpace:
         return load_space(Path(self.space_file), self.algo)
+
+    def plan(self):
+        from pgservice.orchestration.ablation import load_ablation
+
+        return load_ablation(Path(self.space_file))
+
+    def config_for(self, point: dict[str, Any]):
+        if self.kind == "ablation":
+            return self.plan().config(point["variant"], self.trial_overrides())
+        return point_to_config(self.space(), point, self.trial_overrides())
+
+    def param_names(self) -> list[str]:
+        if self.kind == "ablation":
+            return ["variant"]
+        return [d.name for d in self.space().dimensions]
 
     def trial_overrides(self) -> dict[str, Any]:
         return {**self.overrides, "repetitions": self.repetitions, "seed": self.seed}
@@ -143,8 +159,8 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
     from pgservice.tracking.mlflow_runs import MlflowReporter
 
     sweep = SweepSpec(**spec)
-    space = sweep.space()
-    config = point_to_config(space, point, sweep.trial_overrides())
+    config = sweep.config_for(point)
+    variant = point.get("variant") if sweep.kind == "ablation" else None
     context = tune.get_context()
     trial_id = context.get_trial_id()
     node_id = ray.get_runtime_context().get_node_id()
@@ -158,9 +174,11 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
     if state is None:
         # A trial restarting without a checkpoint replaces any runs an earlier attempt left.
         writer.send("purge", sweep.experiment, {"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id})
+        extra_tags = {"variant": variant} if variant else {}
         tracker = MlflowReporter.start(
-            writer, sweep.experiment, config, parent=sweep.sweep_run_id, run_name=f"trial-{trial_id}",
-            tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id, "pgservice.node_id": node_id},
+            writer, sweep.experiment, config, parent=sweep.sweep_run_id, run_name=variant or f"trial-{trial_id}",
+            tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id, "pgservice.node_id": node_id,
+                  **extra_tags},
             log_models=sweep.log_models, deferred=True, kind="trial",
             rep_tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id},
         )
@@ -339,8 +357,8 @@ def git_sha() -> str:
 class LiveTrials:
     """A rich view of the sweep's trials, as a Tune callback (runs in the driver)."""
 
-    def __init__(self, space: SearchSpace, enabled: bool) -> None:
-        self.names = [d.name for d in space.dimensions]
+    def __init__(self, names: list[str], enabled: bool) -> None:
+        self.names = names
         self.rows: dict[str, dict[str, Any]] = {}
         self.enabled = enabled
         self.live = None
@@ -403,7 +421,7 @@ class LiveTrials:
             self.live = None
 
 
-def _tuner(spec: SweepSpec, space: SearchSpace, live: LiveTrials, restore: bool):
+def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     import ray
     from ray import tune
 
@@ -412,9 +430,13 @@ def _tuner(spec: SweepSpec, space: SearchSpace, live: LiveTrials, restore: bool)
     if restore:
         return tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
     max_concurrent = spec.max_concurrent or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    if spec.kind == "ablation":
+        param_space = {"variant": tune.grid_search(list(spec.plan().variants))}
+    else:
+        param_space = ray_samplers(spec.space())
     return tune.Tuner(
         trainable,
-        param_space=ray_samplers(space),
+        param_space=param_space,
         tune_config=tune.TuneConfig(
             metric="objective",
             mode="max",
@@ -433,10 +455,9 @@ def _tuner(spec: SweepSpec, space: SearchSpace, live: LiveTrials, restore: bool)
     )
 
 
-def sweep_table(result_grid, space: SearchSpace) -> list[dict[str, Any]]:
+def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
     """One entry per trial, sorted by the objective (best first)."""
     entries = []
-    names = [d.name for d in space.dimensions]
     for res in result_grid:
         m = res.metrics or {}
         reps = json.loads(m["repetitions_json"]) if m.get("repetitions_json") else []
@@ -481,7 +502,7 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     from rich.console import Console
 
     console = console or Console()
-    space = spec.space()
+    names = spec.param_names()
     client = MlflowClient(spec.tracking_uri)
     if not resume:
         Path(spec.storage, spec.name).mkdir(parents=True, exist_ok=True)
@@ -489,8 +510,8 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     started = time.perf_counter()
     os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's own console output off: pgservice shows its view
     init_ray(address)
-    live = LiveTrials(space, progress)
-    tuner = _tuner(spec, space, live, restore=resume)
+    live = LiveTrials(names, progress)
+    tuner = _tuner(spec, live, restore=resume)
     status = "FAILED"
     try:
         with live:
@@ -504,13 +525,15 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             _reconcile(client, spec, "KILLED" if status == "KILLED" else "FAILED")
             client.set_terminated(spec.sweep_run_id, status)
     wall = time.perf_counter() - started
-    entries = sweep_table(grid, space)
+    entries = sweep_table(grid, names)
     _reconcile(client, spec, "KILLED")
-    summary = {"sweep": spec.name, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
-               "space": space.describe(), "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
+    described = spec.plan().variants if spec.kind == "ablation" else spec.space().describe()
+    summary = {"sweep": spec.name, "kind": spec.kind, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
+               "space": described, "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
                "trials": entries}
     best = next((e for e in entries if e["status"] == "TERMINATED"), None)
-    if best is not None:
+    if best is not None and spec.kind == "sweep":
+        space = spec.space()
         summary["best"] = {"trial_id": best["trial_id"], "params": best["params"], "objective": best["objective"]}
         registered = register_best(client, spec, best)
         if registered:
@@ -519,7 +542,7 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             summary["confirm"] = confirm_winner(spec, space, best, confirm, console)
     _log_sweep_results(client, spec, entries, summary)
     client.set_terminated(spec.sweep_run_id, "FINISHED")
-    console.print(results_table(entries, space))
+    console.print(results_table(entries, names))
     summary = json_safe(summary)
     if output is not None:
         output.write_text(json.dumps(summary, indent=2, default=str))
@@ -635,10 +658,9 @@ def _log_sweep_results(client, spec: SweepSpec, entries: list[dict[str, Any]], s
     }))
 
 
-def results_table(entries: list[dict[str, Any]], space: SearchSpace):
+def results_table(entries: list[dict[str, Any]], names: list[str]):
     from rich.table import Table
 
-    names = [d.name for d in space.dimensions]
     short = {"update_every": "f", "depth": "n"}
     t = Table(title="sets by objective: validated repetitions, then mean validation return")
     for col in ["#", "trial", *[short.get(n, n) for n in names], "solved", "mean val", "status"]:
@@ -652,7 +674,7 @@ def results_table(entries: list[dict[str, Any]], space: SearchSpace):
     return t
 
 
-def create_sweep_run(spec_fields: dict[str, Any], space: SearchSpace) -> str:
+def create_sweep_run(spec_fields: dict[str, Any], described: dict[str, Any], fixed: dict[str, Any]) -> str:
     """The sweep's parent run: search, space, seed, git SHA and command."""
     from mlflow import MlflowClient
     from mlflow.entities import Param
@@ -662,13 +684,14 @@ def create_sweep_run(spec_fields: dict[str, Any], space: SearchSpace) -> str:
     uri = spec_fields["tracking_uri"]
     client = MlflowClient(uri)
     exp_id = ensure_experiment(uri, spec_fields["experiment"])
-    run = client.create_run(exp_id, run_name=f"sweep-{spec_fields['name']}", tags={
-        "pgservice.kind": "sweep", "pgservice.command": spec_fields.get("command", ""), "git_sha": git_sha(),
+    kind = spec_fields.get("kind", "sweep")
+    run = client.create_run(exp_id, run_name=f"{kind}-{spec_fields['name']}", tags={
+        "pgservice.kind": kind, "pgservice.command": spec_fields.get("command", ""), "git_sha": git_sha(),
         "sweep_name": spec_fields["name"],
     })
     params = {"search": spec_fields["search"], "seed": spec_fields["seed"], "algo": spec_fields["algo"],
               "num_samples": spec_fields["num_samples"], "repetitions": spec_fields["repetitions"],
-              "space": json.dumps(space.describe()), "fixed": json.dumps(space.fixed),
+              "space": json.dumps(described), "fixed": json.dumps(fixed),
               "overrides": json.dumps(spec_fields["overrides"]), "space_file": spec_fields["space_file"],
               "python": sys.version.split()[0]}
     client.log_batch(run.info.run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])

@@ -1,0 +1,1 @@
+"""Reports rebuilt from MLflow: tables, figures and the report's claims tested."""
