@@ -55,3 +55,74 @@ class MlflowServer:
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, 9)
                 self.proc.wait()
+
+
+class PostgresDatabase:
+    """A fresh database on the PostgreSQL of this machine (127.0.0.1:5432, trust auth)."""
+
+    def __init__(self, prefix: str = "pgservice_test") -> None:
+        import uuid
+
+        self.name = f"{prefix}_{uuid.uuid4().hex[:10]}"
+        self.admin = dict(host=os.environ.get("PGHOST", "127.0.0.1"), port=int(os.environ.get("PGPORT", 5432)),
+                          user=os.environ.get("PGUSER", "postgres"), dbname="postgres")
+        self.uri = f"postgresql://{self.admin['user']}@{self.admin['host']}:{self.admin['port']}/{self.name}"
+
+    def _execute(self, sql: str) -> None:
+        import psycopg2
+
+        conn = psycopg2.connect(**self.admin)
+        conn.autocommit = True
+        try:
+            with conn.cursor() as cur:
+                cur.execute(sql)
+        finally:
+            conn.close()
+
+    def create(self) -> PostgresDatabase:
+        self._execute(f'CREATE DATABASE "{self.name}"')
+        return self
+
+    def drop(self) -> None:
+        self._execute(f'DROP DATABASE IF EXISTS "{self.name}" WITH (FORCE)')
+
+
+class RayCluster:
+    """A Ray head and worker nodes started with `ray start` on 127.0.0.1, token auth on."""
+
+    def __init__(self, log_dir: Path) -> None:
+        import secrets
+
+        self.port = free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.env = {**os.environ, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": secrets.token_hex(24)}
+        self.log_dir = log_dir
+        self.ray = str(Path(sys.executable).with_name("ray"))
+
+    def _run(self, args: list[str], name: str) -> None:
+        with open(self.log_dir / f"{name}.log", "ab") as log:
+            subprocess.run([self.ray, *args], env=self.env, stdout=log, stderr=subprocess.STDOUT, check=True,
+                           timeout=180)
+
+    def start_head(self, cpus: int) -> None:
+        self._run(["start", "--head", "--node-ip-address=127.0.0.1", f"--port={self.port}", f"--num-cpus={cpus}",
+                   "--include-dashboard=false", "--disable-usage-stats"], "head")
+
+    def add_worker(self, cpus: int) -> None:
+        self._run(["start", f"--address={self.address}", "--node-ip-address=127.0.0.1", f"--num-cpus={cpus}",
+                   "--disable-usage-stats"], "worker")
+
+    def nodes(self) -> list[dict]:
+        import json as _json
+
+        script = (
+            "import json, sys, ray; ray.init(address=sys.argv[1], _node_ip_address='127.0.0.1', log_to_driver=False);"
+            "print(json.dumps([{'id': n['NodeID'], 'alive': n['Alive'], 'cpu': n['Resources'].get('CPU', 0)}"
+            " for n in ray.nodes()]))"
+        )
+        out = subprocess.run([sys.executable, "-c", script, self.address], env=self.env, capture_output=True,
+                             text=True, timeout=120)
+        return _json.loads(out.stdout.strip().splitlines()[-1])
+
+    def stop(self) -> None:
+        subprocess.run([self.ray, "stop", "--force"], env=self.env, capture_output=True, timeout=120)

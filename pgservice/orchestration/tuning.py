@@ -311,6 +311,11 @@ def init_ray(address: str | None) -> None:
         return
     kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
     if address:
+        host = urlparse(address if "://" in address else f"tcp://{address}").hostname or ""
+        if host.startswith("127.") or host == "localhost":
+            # A cluster on loopback: keep the driver there too (Ray would pick this
+            # machine's other address and not find itself among the nodes).
+            kwargs["_node_ip_address"] = "127.0.0.1"
         ray.init(address=address, **kwargs)
     else:
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1", **kwargs)
@@ -509,6 +514,9 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
         Path(spec.storage, spec.name, SWEEP_FILE).write_text(json.dumps(asdict(spec), indent=2))
     started = time.perf_counter()
     os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's own console output off: pgservice shows its view
+    # Frequent trial checkpoints force experiment snapshots (num_to_keep=2), which is what
+    # keeps --resume close to the trials' latest checkpoints; the warning about it is noise.
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
     init_ray(address)
     live = LiveTrials(names, progress)
     tuner = _tuner(spec, live, restore=resume)

@@ -1,0 +1,99 @@
+"""The compose topology without Docker: PostgreSQL-backed MLflow server, a Ray head and a
+worker node with token auth, all on 127.0.0.1, and `pgservice tune --address` against them."""
+
+import json
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from tests.conftest import run_cli
+from tests.integration.test_tune import FAST_SPACE
+from tests.servers import MlflowServer, PostgresDatabase, RayCluster
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    root = tmp_path_factory.mktemp("stack")
+    db = PostgresDatabase().create()
+    server = MlflowServer(db.uri, root / "artifacts", root / "mlflow.log")
+    cluster = RayCluster(root)
+    try:
+        server.start()
+        cluster.start_head(cpus=1)
+        cluster.add_worker(cpus=1)
+        yield {"root": root, "server": server, "cluster": cluster, "db": db}
+    finally:
+        cluster.stop()
+        server.stop()
+        db.drop()
+
+
+def test_sweep_on_two_ray_nodes_tracked_on_the_postgres_backed_server(stack, tmp_path):
+    from mlflow import MlflowClient
+
+    server, cluster = stack["server"], stack["cluster"]
+    nodes = cluster.nodes()
+    assert len([n for n in nodes if n["alive"]]) == 2
+    space = tmp_path / "space.yaml"
+    space.write_text(yaml.safe_dump(FAST_SPACE))
+    env = {k: cluster.env[k] for k in ("RAY_AUTH_MODE", "RAY_AUTH_TOKEN")}
+    proc = run_cli(["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "2", "--repetitions", "2",
+                    "--name", "c1", "--address", cluster.address, "--tracking-uri", server.uri, "--experiment",
+                    "cluster", "--max-concurrent", "2", "--no-progress", "--output", "out.json",
+                    "--storage", str(tmp_path / "tune")], tmp_path, timeout=900, env=env)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    out = json.loads((tmp_path / "out.json").read_text())
+    client = MlflowClient(server.uri)
+    exp = client.get_experiment_by_name("cluster")
+    runs = client.search_runs([exp.experiment_id], max_results=100)
+    trials = [r for r in runs if r.data.tags.get("pgservice.kind") == "trial"]
+    reps = [r for r in runs if r.data.tags.get("pgservice.kind") == "repetition"]
+    assert len(trials) == 2 and len(reps) == 4
+    assert all(r.info.status == "FINISHED" for r in runs)
+    # the trials ran on both nodes (each node offers one CPU, each trial takes one)
+    used = {t.data.tags["pgservice.node_id"] for t in trials}
+    assert used == {n["id"] for n in nodes if n["alive"]}
+    for rep in reps:
+        hist = client.get_metric_history(rep.info.run_id, "train_return")
+        assert len(hist) == int(rep.data.metrics["train_episodes"])
+        attempts = int(rep.data.metrics["validation_attempts"])
+        if attempts:
+            names = {a.path for a in client.list_artifacts(rep.info.run_id, "validation")}
+            assert f"validation/attempt_{attempts}_hist.png" in names
+            assert f"validation/attempt_{attempts}.json" in names
+        assert "model_uri.actor" in rep.data.tags
+    # artifacts went through the server's proxy into its artifact destination
+    assert any((stack["root"] / "artifacts").rglob("*.png"))
+    import mlflow
+
+    mlflow.set_tracking_uri(server.uri)
+    actor = mlflow.pytorch.load_model(reps[0].data.tags["model_uri.actor"])
+    envs = gym.make_vec("CartPole-v1", num_envs=8)
+    obs, _ = envs.reset(seed=3)
+    done = np.zeros(8, dtype=bool)
+    total = np.zeros(8)
+    for _ in range(500):
+        with torch.no_grad():
+            action = actor(torch.as_tensor(obs)).numpy().argmax(-1)
+        obs, r, term, trunc, _ = envs.step(action)
+        total += r * ~done
+        done |= term | trunc
+        if done.all():
+            break
+    assert total.min() >= 8
+    assert out["registered_model"]["name"] == "pgservice-CartPole-v1-reinforce"
+
+
+def test_tune_refuses_a_cluster_without_the_token(stack, tmp_path):
+    """Token auth is on: a driver without the token cannot join."""
+    space = tmp_path / "space.yaml"
+    space.write_text(yaml.safe_dump(FAST_SPACE))
+    proc = run_cli(["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "1", "--repetitions", "1",
+                    "--address", stack["cluster"].address, "--tracking-uri", stack["server"].uri, "--no-progress"],
+                   tmp_path, timeout=300, env={"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "wrong-token"})
+    assert proc.returncode != 0
