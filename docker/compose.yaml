@@ -42,7 +42,7 @@ services:
       - mlflow
       - server
       - --backend-store-uri
-      - postgresql://mlflow:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in docker/.env}@postgres:5432/mlflow
+      - postgresql+psycopg2://mlflow:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in docker/.env}@postgres:5432/mlflow
       - --artifacts-destination
       - /mlartifacts
       - --serve-artifacts

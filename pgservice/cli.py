@@ -174,6 +174,7 @@ def tune(
             _fail(f"--resume: {spec_file} is corrupt ({type(err).__name__})")
         check_reachable(spec.tracking_uri)
         tuning.check_ray_address(address)
+        tuning.init_ray(address)
     else:
         file = space or _default_space_file(algo)
         sp = load_space(file, algo)
@@ -202,6 +203,7 @@ def tune(
                       max_concurrent=max_concurrent, command=" ".join(sys.argv))
         if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
             fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}
+        tuning.init_ray(address)  # join (or start) Ray before anything is written to MLflow
         fields["sweep_run_id"] = tuning.create_sweep_run(fields, sp.describe(), sp.fixed)
         spec = tuning.SweepSpec(**fields)
 
@@ -266,6 +268,7 @@ def reproduce_ablation(
                   num_samples=1, seed=seed, repetitions=reps, overrides=overrides, tracking_uri=uri,
                   experiment=experiment, storage=str(storage), log_models=log_models, max_concurrent=max_concurrent,
                   command=" ".join(sys.argv), kind="ablation")
+    tuning.init_ray(address)
     fields["sweep_run_id"] = tuning.create_sweep_run(fields, plan.variants, plan.fixed)
     spec = tuning.SweepSpec(**fields)
     console = Console()
@@ -329,6 +332,7 @@ def main() -> None:
 
     logging.getLogger("mlflow").setLevel(logging.WARNING)
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
     command = sys.argv[1] if len(sys.argv) > 1 else ""
     prefix = f"pgservice {command}".strip()
     try:

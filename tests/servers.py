@@ -66,7 +66,7 @@ class PostgresDatabase:
         self.name = f"{prefix}_{uuid.uuid4().hex[:10]}"
         self.admin = dict(host=os.environ.get("PGHOST", "127.0.0.1"), port=int(os.environ.get("PGPORT", 5432)),
                           user=os.environ.get("PGUSER", "postgres"), dbname="postgres")
-        self.uri = f"postgresql://{self.admin['user']}@{self.admin['host']}:{self.admin['port']}/{self.name}"
+        self.uri = f"postgresql+psycopg2://{self.admin['user']}@{self.admin['host']}:{self.admin['port']}/{self.name}"
 
     def _execute(self, sql: str) -> None:
         import psycopg2

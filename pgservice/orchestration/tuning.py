@@ -316,7 +316,11 @@ def init_ray(address: str | None) -> None:
             # A cluster on loopback: keep the driver there too (Ray would pick this
             # machine's other address and not find itself among the nodes).
             kwargs["_node_ip_address"] = "127.0.0.1"
-        ray.init(address=address, **kwargs)
+        try:
+            ray.init(address=address, **kwargs)
+        except Exception as err:  # noqa: BLE001 - auth, version and connection failures alike
+            words = " ".join(str(err).split())[:300] or type(err).__name__
+            raise ConfigError(f"address: cannot join the Ray cluster at {address}: {words}") from None
     else:
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1", **kwargs)
 

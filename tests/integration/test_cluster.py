@@ -96,4 +96,10 @@ def test_tune_refuses_a_cluster_without_the_token(stack, tmp_path):
     proc = run_cli(["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "1", "--repetitions", "1",
                     "--address", stack["cluster"].address, "--tracking-uri", stack["server"].uri, "--no-progress"],
                    tmp_path, timeout=300, env={"RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "wrong-token"})
-    assert proc.returncode != 0
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip() and " INFO " not in ln]
+    print("REFUSED:", proc.stderr[-1500:])
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr, proc.stderr[-2000:]
+    assert lines[-1].startswith("pgservice tune: error: address: cannot join the Ray cluster"), lines
+    from mlflow import MlflowClient
+
+    assert MlflowClient(stack["server"].uri).get_experiment_by_name("pgservice-tune-reinforce") is None

@@ -35,7 +35,7 @@ def test_mlflow_server_on_postgres_with_proxied_artifacts_and_allowed_hosts():
     cmd = ml["command"]
     assert cmd[:2] == ["mlflow", "server"]
     args = dict(zip(cmd[2::1], cmd[3::1]))
-    assert args["--backend-store-uri"].startswith("postgresql://mlflow:${POSTGRES_PASSWORD")
+    assert args["--backend-store-uri"].startswith("postgresql+psycopg2://mlflow:${POSTGRES_PASSWORD")
     assert args["--backend-store-uri"].endswith("@postgres:5432/mlflow")
     assert args["--artifacts-destination"] == "/mlartifacts" and "--serve-artifacts" in cmd
     assert "127.0.0.1:5000" in args["--allowed-hosts"].split(",")
