@@ -56,6 +56,16 @@ def check_output_path(path: Optional[Path]) -> Optional[Path]:
     return path
 
 
+def writable_dir(path: Path, flag: str) -> None:
+    """A directory the command will write to: created if missing, and writable."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        _fail(f"{flag}: cannot create {path} ({err.strerror})")
+    if not os.access(path, os.W_OK):
+        _fail(f"{flag}: {path} is not writable")
+
+
 def merged_config(config_file: Optional[Path], flags: dict[str, Any]):
     """defaults < YAML file < flags given on the command line."""
     values: dict[str, Any] = {}
@@ -187,12 +197,7 @@ def tune(
         uri = resolve_tracking_uri(tracking_uri)
         check_reachable(uri)
         tuning.check_ray_address(address)
-        try:
-            storage.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            _fail(f"--storage: cannot create {storage} ({err.strerror})")
-        if not os.access(storage, os.W_OK):
-            _fail(f"--storage: {storage} is not writable")
+        writable_dir(storage, "--storage")
         sweep_name = name or f"{algo}-{search}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
         if (storage / sweep_name).exists():
             _fail(f"--name: a sweep named {sweep_name!r} exists in {storage}; use --resume {sweep_name} or another name")
@@ -254,13 +259,8 @@ def reproduce_ablation(
     tuning.check_ray_address(address)
     storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
     out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
-    for path, flag in ((storage, "--storage"), (out_dir, "--output-dir")):
-        try:
-            path.mkdir(parents=True, exist_ok=True)
-        except OSError as err:
-            _fail(f"{flag}: cannot create {path} ({err.strerror})")
-        if not os.access(path, os.W_OK):
-            _fail(f"{flag}: {path} is not writable")
+    writable_dir(storage, "--storage")
+    writable_dir(out_dir, "--output-dir")
     ablation_name = name or f"ablation-{datetime.datetime.now():%Y%m%d-%H%M%S}"
     if (storage / ablation_name).exists():
         _fail(f"--name: {ablation_name!r} exists in {storage}")
