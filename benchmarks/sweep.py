@@ -26,7 +26,8 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def pgservice(args: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
-    env = {**os.environ, "PGSERVICE_HOME": str(cwd)}
+    env = {**{k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")},
+           "PGSERVICE_HOME": str(cwd)}
     started = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pgservice", *args], cwd=cwd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - started

@@ -12,8 +12,14 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 
 
+# Variables the CLI reads as defaults; `mlflow.set_tracking_uri` in a test sets the first
+# in this process, so they are passed to a command only when a test says so.
+CLI_DEFAULT_VARS = ("MLFLOW_TRACKING_URI", "RAY_ADDRESS", "PGSERVICE_STORAGE")
+
+
 def run_cli(args: list[str], cwd: Path, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    full_env = {**os.environ, "PGSERVICE_HOME": str(cwd), "PYTHONUNBUFFERED": "1", **(env or {})}
+    base = {k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}
+    full_env = {**base, "PGSERVICE_HOME": str(cwd), "PYTHONUNBUFFERED": "1", **(env or {})}
     return subprocess.run(
         [sys.executable, "-m", "pgservice", *args],
         cwd=cwd,
