@@ -36,7 +36,8 @@ SPACE = {
 
 
 def pgservice(args: list[str], cwd: Path, env: dict | None = None) -> tuple[float, str]:
-    full = {**os.environ, "PGSERVICE_HOME": str(cwd), **(env or {})}
+    full = {**{k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")},
+            "PGSERVICE_HOME": str(cwd), **(env or {})}
     started = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "pgservice", *args], cwd=cwd, env=full, capture_output=True, text=True)
     wall = time.perf_counter() - started
