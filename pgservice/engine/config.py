@@ -136,16 +136,6 @@ def load_yaml(path: Path) -> dict[str, Any]:
     return data
 
 
-def config_from_yaml_section(path: Path, section: str | None = None) -> dict[str, Any]:
-    """The fixed-config part of a tune_configs file: its `fixed:` mapping, or the whole file."""
-    data = load_yaml(path)
-    if section is not None:
-        data = data.get(section, {}) or {}
-        if not isinstance(data, dict):
-            raise ConfigError(f"{path}: '{section}' must be a mapping")
-    return data
-
-
 TUNE_FILE_KEYS = {"algo", "fixed", "selected", "space", "search"}
 
 

@@ -33,6 +33,7 @@ import numpy as np
 
 from pgservice.engine.config import ConfigError
 from pgservice.orchestration.space import SearchSpace, load_space, point_to_config
+from pgservice.strict_json import json_safe
 
 SOLVED_WEIGHT = 1e6
 NO_VALIDATION_SCORE = -1e5
@@ -559,17 +560,6 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     if output is not None:
         output.write_text(json.dumps(summary, indent=2, default=str))
     return summary
-
-
-def json_safe(obj):
-    """NaN and inf become null, so the output is strict JSON."""
-    if isinstance(obj, float):
-        return obj if np.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {k: json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [json_safe(v) for v in obj]
-    return obj
 
 
 def _reconcile(client, spec: SweepSpec, status: str) -> None:

@@ -25,6 +25,7 @@ import numpy as np
 import pandas as pd
 
 from pgservice.engine.config import ConfigError
+from pgservice.strict_json import json_safe
 
 SMOOTH = 100  # episodes in the rolling mean of the training curves (the criterion's window)
 
@@ -371,25 +372,13 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
     for key, name in files.items():
         lines += [f"### {key}", "", f"![{key}]({name})", ""]
     (out_dir / "report.md").write_text("\n".join(lines) + "\n")
-    (out_dir / json_name).write_text(json.dumps(_json_safe(data), indent=2))
+    (out_dir / json_name).write_text(json.dumps(json_safe(data), indent=2))
     if log:
         from mlflow import MlflowClient
 
         MlflowClient(tracking_uri).log_artifacts(parent_id, str(out_dir), "report")
-    return {"kind": study.kind, "dir": str(out_dir), "json": json_name, "data": _json_safe(data), "files": files}
+    return {"kind": study.kind, "dir": str(out_dir), "json": json_name, "data": json_safe(data), "files": files}
 
 
 def _f(x, fmt: str = ".2f") -> str:
     return "-" if x is None else format(x, fmt)
-
-
-def _json_safe(obj):
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    if isinstance(obj, dict):
-        return {str(k): _json_safe(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_json_safe(v) for v in obj]
-    if isinstance(obj, np.generic):
-        return _json_safe(obj.item())
-    return obj

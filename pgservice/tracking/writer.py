@@ -78,13 +78,6 @@ class TrackingWriter:
             raise TrackingError(errors[0])
         return runs
 
-    def kill(self) -> None:
-        """Stop at once, dropping what is queued (used when the run is being abandoned)."""
-        self.closed = True
-        if self._process.is_alive():
-            self._process.kill()
-        self._process.join(timeout=10)
-
     def _receive(self, timeout: float):
         deadline = time.monotonic() + timeout
         while True:
