@@ -308,22 +308,17 @@ def _print_report(console, result) -> None:
         console.print(f"- {claim['words']}")
 
 
-def _repo_file(name: str) -> Path:
+def _repo_file(name: str, flag: str = "--config") -> Path:
+    """A tune_configs file: ./tune_configs first, then the one beside the package."""
     repo = Path(__file__).resolve().parents[1] / "tune_configs"
     for c in (Path.cwd() / "tune_configs", repo):
         if (c / name).exists():
             return c / name
-    raise ConfigError(f"--config: no {name} in ./tune_configs or {repo}; pass --config FILE")
+    raise ConfigError(f"{flag}: no {name} in ./tune_configs or {repo}; pass {flag} FILE")
 
 
 def _default_space_file(algo: str) -> Path:
-    repo = Path(__file__).resolve().parents[1] / "tune_configs"
-    candidates = [Path.cwd() / "tune_configs", repo]
-    fname = "reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml"
-    for c in candidates:
-        if (c / fname).exists():
-            return c / fname
-    raise ConfigError(f"--space: no {fname} in ./tune_configs or {repo}; pass --space FILE")
+    return _repo_file("reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml", flag="--space")
 
 
 def main() -> None:

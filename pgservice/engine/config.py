@@ -117,8 +117,9 @@ def build_config(values: dict[str, Any], source: str = "config") -> TrainConfig:
         raise ConfigError(f"{source}: {err}") from None
 
 
-def load_yaml(path: Path) -> dict[str, Any]:
-    """Read a YAML mapping, raising ConfigError on a missing or malformed file."""
+def load_yaml(path: Path, fields: set[str] | None = None) -> dict[str, Any]:
+    """Read a YAML mapping, raising ConfigError on a missing or malformed file, or (with
+    `fields`) on a top-level field outside that set."""
     try:
         text = Path(path).read_text()
     except OSError as err:
@@ -133,6 +134,9 @@ def load_yaml(path: Path) -> dict[str, Any]:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of fields, got {type(data).__name__}")
+    unknown = sorted(set(data) - fields) if fields is not None else []
+    if unknown:
+        raise ConfigError(f"{path}: unknown top-level field {unknown[0]!r}")
     return data
 
 
@@ -148,9 +152,7 @@ def train_values_from_file(path: Path) -> dict[str, Any]:
     data = load_yaml(path)
     if not TUNE_FILE_KEYS.intersection(data) - {"algo"}:
         return data
-    unknown = sorted(set(data) - TUNE_FILE_KEYS)
-    if unknown:
-        raise ConfigError(f"{path}: unknown top-level field {unknown[0]!r}")
+    load_yaml(path, TUNE_FILE_KEYS)  # a tune_configs file: only its own top-level fields
     values: dict[str, Any] = {}
     if "algo" in data:
         values["algo"] = data["algo"]

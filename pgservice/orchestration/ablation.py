@@ -29,11 +29,8 @@ class AblationPlan:
 
 
 def load_ablation(path: Path) -> AblationPlan:
-    data = load_yaml(path)
+    data = load_yaml(path, FILE_KEYS)
     src = str(path)
-    unknown = sorted(set(data) - FILE_KEYS)
-    if unknown:
-        raise ConfigError(f"{src}: unknown top-level field {unknown[0]!r}")
     variants = data.get("variants")
     if not isinstance(variants, dict) or not variants:
         raise ConfigError(f"{src}: 'variants' is empty: name at least one variant")

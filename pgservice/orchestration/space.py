@@ -45,11 +45,8 @@ class SearchSpace:
 
 def load_space(path: Path, algo: str | None = None) -> SearchSpace:
     """Read and validate a tune_configs file; every problem is one ConfigError line."""
-    data = load_yaml(path)
+    data = load_yaml(path, FILE_KEYS)
     src = str(path)
-    unknown = sorted(set(data) - FILE_KEYS)
-    if unknown:
-        raise ConfigError(f"{src}: unknown top-level field {unknown[0]!r}")
     file_algo = data.get("algo")
     if algo is not None and file_algo is not None and file_algo != algo:
         raise ConfigError(f"{src}: algo is {file_algo!r} but --algo is {algo!r}")

@@ -197,8 +197,7 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
         tracker.current_update = trainer.updates
         trainer.reporter = FanOutReporter([tracker, events])
         events.episodes = state.get("episodes", 0)
-        restored_tags = {"pgservice.node_id": node_id, "pgservice.restored": str(state.get("restores", 0) + 1)}
-        tracker.queued.append(("tags", "set", restored_tags))
+        tracker.queued.append(("tags", "set", {"pgservice.restored": str(state.get("restores", 0) + 1)}))
     tracker.queued.append(("tags", "set", {"pgservice.node_id": node_id}))
     restores = 0 if state is None else state.get("restores", 0) + 1
 
