@@ -51,8 +51,14 @@ def check_output_path(path: Optional[Path]) -> Optional[Path]:
         _fail(f"output: {path} is a directory")
     if not parent.exists():
         _fail(f"output: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK) or (path.exists() and not os.access(path, os.W_OK)):
-        _fail(f"output: {path} is not writable")
+    existed = path.exists()
+    try:  # a real open: permission bits alone say nothing for root or a read-only mount
+        with open(path, "a"):
+            pass
+    except OSError as err:
+        _fail(f"output: {path} is not writable ({err.strerror})")
+    if not existed:
+        path.unlink(missing_ok=True)
     return path
 
 
@@ -145,6 +151,9 @@ def tune(
     confirm: int = typer.Option(0, help="retrain the winner on this many fresh seeds"),
     checkpoint_seconds: float = typer.Option(20.0, "--checkpoint-seconds", help="trial checkpoint period"),
     max_failures: int = typer.Option(2, "--max-failures", help="retries of a failed trial from its checkpoint"),
+    tracking_retry_seconds: float = typer.Option(
+        300.0, "--tracking-retry-seconds", envvar="PGSERVICE_TRACKING_RETRY_SECONDS",
+        help="how long a trial keeps retrying writes while the MLflow server is down before it fails"),
     output: Optional[Path] = typer.Option(None, help="write the sweep table JSON here"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
@@ -168,6 +177,12 @@ def tune(
         _fail(f"--confirm: must be >= 0 (got {confirm})")
     if max_concurrent is not None and max_concurrent < 1:
         _fail(f"--max-concurrent: must be at least 1 (got {max_concurrent})")
+    if max_failures < 0:
+        _fail(f"--max-failures: must be >= 0 (got {max_failures})")
+    if not tracking_retry_seconds >= 0:
+        _fail(f"--tracking-retry-seconds: must be >= 0 (got {tracking_retry_seconds})")
+    if not checkpoint_seconds >= 0:
+        _fail(f"--checkpoint-seconds: must be >= 0 (got {checkpoint_seconds})")
     output = check_output_path(output)
     storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
 
@@ -179,7 +194,8 @@ def tune(
             _fail(f"--resume: no sweep named {resume!r} in {storage}")
         try:
             fields = json.loads(spec_file.read_text())
-            spec = tuning.SweepSpec(**fields)
+            # Resume where the sweep was found (a sweep directory may have been moved).
+            spec = tuning.SweepSpec(**{**fields, "storage": str(storage)})
         except (ValueError, TypeError) as err:
             _fail(f"--resume: {spec_file} is corrupt ({type(err).__name__})")
         check_reachable(spec.tracking_uri)
@@ -205,6 +221,7 @@ def tune(
                       num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
                       checkpoint_seconds=checkpoint_seconds, log_models=log_models, max_failures=max_failures,
+                      tracking_retry_seconds=tracking_retry_seconds,
                       max_concurrent=max_concurrent, command=" ".join(sys.argv))
         if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
             fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}

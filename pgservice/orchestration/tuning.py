@@ -76,6 +76,7 @@ class SweepSpec:
     log_models: bool = True
     max_failures: int = 2
     max_concurrent: int | None = None
+    tracking_retry_seconds: float = 300.0
     command: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     kind: str = "sweep"  # or "ablation": space_file is an ablation plan, one trial per variant
@@ -124,13 +125,20 @@ def load_trial_state(path: Path) -> dict[str, Any]:
 _WRITERS: dict[str, Any] = {}
 
 
-def _shared_writer(tracking_uri: str):
-    """One tracking writer per worker process and URI, reused by the trials it runs."""
+def _shared_writer(tracking_uri: str, retry_seconds: float):
+    """One tracking writer per worker process and URI, reused by the trials it runs.
+
+    A writer that failed (a write it could not make) is replaced: the retried trial starts
+    from its checkpoint with a fresh one.
+    """
     from pgservice.tracking.writer import TrackingWriter
 
     writer = _WRITERS.get(tracking_uri)
-    if writer is None or writer.closed or not writer._process.is_alive():
-        writer = _WRITERS[tracking_uri] = TrackingWriter(tracking_uri)
+    if writer is not None and not writer.usable:
+        writer.kill()
+        writer = None
+    if writer is None:
+        writer = _WRITERS[tracking_uri] = TrackingWriter(tracking_uri, retry_seconds=retry_seconds)
     return writer
 
 
@@ -165,7 +173,7 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
     context = tune.get_context()
     trial_id = context.get_trial_id()
     node_id = ray.get_runtime_context().get_node_id()
-    writer = _shared_writer(sweep.tracking_uri)
+    writer = _shared_writer(sweep.tracking_uri, sweep.tracking_retry_seconds)
     events = _Events()
     checkpoint = tune.get_checkpoint()
     state = None
@@ -194,6 +202,7 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
         writer.barrier()
         committed = int(writer.info.get("set", {}).get("pgservice.committed_update", "0"))
         tracker.skip_until_update = committed
+        tracker.logged_steps, tracker.logged_tags = dict(writer.latest), dict(writer.info)
         tracker.current_update = trainer.updates
         trainer.reporter = FanOutReporter([tracker, events])
         events.episodes = state.get("episodes", 0)
@@ -234,7 +243,7 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
     try:
         last = time.monotonic()
         while trainer.step():
-            fault.maybe(trainer.updates)
+            fault.maybe(trainer)
             if time.monotonic() - last >= sweep.checkpoint_seconds:
                 report(final=False)
                 last = time.monotonic()
@@ -259,10 +268,11 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
 
 
 class _Fault:
-    """Fault injection for the reliability tests: PGSERVICE_FAULT=raise:N or kill:N.
+    """Fault injection for the reliability tests: PGSERVICE_FAULT=raise:N, kill:N or nan:N.
 
-    The driver copies the variable into the sweep spec; a trial's first attempt then raises
-    (or SIGKILLs its own worker process) after N updates. Restored attempts run clean.
+    The driver copies the variable into the sweep spec; a trial's first attempt then raises,
+    SIGKILLs its own worker process, or writes NaN into the first active repetition's actor
+    weights, after N updates. Restored attempts run clean.
     """
 
     def __init__(self, spec: str | None, first_attempt: bool) -> None:
@@ -271,8 +281,16 @@ class _Fault:
             kind, _, n = spec.partition(":")
             self.kind, self.after = kind, int(n or 1)
 
-    def maybe(self, updates: int) -> None:
+    def maybe(self, trainer) -> None:
+        updates = trainer.updates
         if self.kind is None or updates < self.after:
+            return
+        if self.kind == "nan":
+            import torch
+
+            with torch.no_grad():
+                trainer.actor.params[0][0] = float("nan")
+            self.kind = None
             return
         if self.kind == "kill":
             import signal
@@ -437,7 +455,13 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
     path = str(Path(spec.storage) / spec.name)
     if restore:
-        return tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
+        try:
+            tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
+        except Exception as err:  # noqa: BLE001 - a missing or corrupt experiment state
+            words = " ".join(str(err).split())[:200] or type(err).__name__
+            raise ConfigError(f"--resume: Tune's state in {path} cannot be restored ({words})") from None
+        check_checkpoints(tuner)
+        return tuner
     max_concurrent = spec.max_concurrent or max(1, int(ray.cluster_resources().get("CPU", 1)))
     if spec.kind == "ablation":
         param_space = {"variant": tune.grid_search(list(spec.plan().variants))}
@@ -462,6 +486,19 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
             verbose=0,
         ),
     )
+
+
+def check_checkpoints(tuner) -> None:
+    """Before resuming: every checkpoint a trial will restore from must load (weights_only)."""
+    for res in tuner.get_results():
+        if (res.metrics or {}).get("complete") or res.checkpoint is None:
+            continue
+        path = Path(res.checkpoint.path) / CHECKPOINT_FILE
+        if not path.is_file():
+            raise ConfigError(f"--resume: checkpoint {path} is missing")
+        state = load_trial_state(path)
+        if not isinstance(state, dict) or not {"trainer", "runs"} <= set(state):
+            raise ConfigError(f"--resume: checkpoint {path} is not a pgservice trial checkpoint")
 
 
 def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:

@@ -119,6 +119,11 @@ class MlflowReporter:
         # checkpoint it restored from): events up to this update are not sent again.
         self.skip_until_update = 0
         self.current_update = 0
+        # What the adopted runs already hold (set from the writer after adopt): per key the
+        # latest step of each metric, and the pgservice./model_uri. tags. A commit cut short
+        # by a failure leaves a prefix of its metrics in MLflow; the replay sends the rest.
+        self.logged_steps: dict[str, dict[str, int]] = {}
+        self.logged_tags: dict[str, dict[str, str]] = {}
 
     # -- opening the run tree ---------------------------------------------------------------
     @classmethod
@@ -229,8 +234,10 @@ class MlflowReporter:
         self._flush(key)
         self._emit("tags", key, {"status": result.status, "reason": result.reason or ""})
         if self.log_models:
-            self._emit("model", key, "actor", _tensors(event.actor), True)
-            if event.critic is not None:
+            held = self.logged_tags.get(key, {})
+            if "model_uri.actor" not in held:
+                self._emit("model", key, "actor", _tensors(event.actor), True)
+            if event.critic is not None and "model_uri.critic" not in held:
                 self._emit("model", key, "critic", _tensors(event.critic), False)
         self._emit("end", key, "FINISHED")
         self.open.discard(key)
@@ -244,6 +251,10 @@ class MlflowReporter:
         if self.deferred:
             self.queued.append(("tags", "set", {"pgservice.committed_update": str(self.current_update)}))
         for op in self.queued:
+            if op[0] == "metrics" and op[1] in self.logged_steps:
+                op = ("metrics", op[1], self._not_logged(op[1], op[2]))
+                if not op[2]:
+                    continue
             self.writer.send(*op)
         self.queued.clear()
         return self.writer.barrier()
@@ -267,6 +278,11 @@ class MlflowReporter:
         if tags:
             self._emit("tags", "set", tags)
         self._emit("end", "set", status)
+
+    def _not_logged(self, key: str, metrics: list[tuple]) -> list[tuple]:
+        """The metrics past the latest step MLflow holds for their name (steps only grow)."""
+        latest = self.logged_steps[key]
+        return [m for m in metrics if m[3] > latest.get(m[0], -1)]
 
     def _flush(self, key: str) -> None:
         out = self.pending[key]

@@ -6,9 +6,19 @@ messages on a queue and a separate process makes the calls, on another core.
 
 Runs are named by keys ("set", "rep0", ...) that the trainer chooses; the writer creates
 them and keeps the key -> run id map, which `barrier()` and `close()` return. A barrier
-waits until everything sent before it is written (used before a checkpoint). Failures are
-collected and raised as TrackingError by barrier() and close(). The writer exits by itself
-when the process that started it dies.
+waits until everything sent before it is written (used before a checkpoint). The writer
+exits by itself when the process that started it dies.
+
+Outages: a write that fails for a transient reason (connection refused or reset, timeout,
+HTTP 429/5xx, a locked sqlite database) is retried with backoff, in order, for up to
+`retry_seconds` (default 300, PGSERVICE_TRACKING_RETRY_SECONDS); everything sent meanwhile
+waits in the queue, so an MLflow server that restarts within the window loses nothing.
+Retried writes are idempotent: metrics are re-sent with their original timestamps (MLflow
+drops exact duplicates), tags and artifacts overwrite, and a run is created once (a token
+tag is looked up before creating it again). A write that fails for good (permanent error, or
+the window passed) makes the writer *failed*: it writes nothing more (later writes would
+leave gaps), barrier() and close() raise TrackingError naming the first failure, and only
+`end` (marking runs FAILED/KILLED) is still tried, once.
 """
 
 from __future__ import annotations
@@ -16,12 +26,27 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue
+import sys
 import time
 import traceback
+import uuid
 from typing import Any
 
 METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 PARENT_TAG = "mlflow.parentRunId"
+TOKEN_TAG = "pgservice.create_token"
+RETRY_SECONDS = 300.0
+# MLflow error codes that no retry will fix.
+PERMANENT_CODES = frozenset({
+    "INVALID_PARAMETER_VALUE", "RESOURCE_DOES_NOT_EXIST", "RESOURCE_ALREADY_EXISTS", "INVALID_STATE",
+    "BAD_REQUEST", "PERMISSION_DENIED", "UNAUTHENTICATED", "ENDPOINT_NOT_FOUND", "NOT_IMPLEMENTED",
+    "INVALID_REQUEST", "MALFORMED_REQUEST",
+})
+
+
+def default_retry_seconds() -> float:
+    value = os.environ.get("PGSERVICE_TRACKING_RETRY_SECONDS")
+    return float(value) if value else RETRY_SECONDS
 
 
 class TrackingError(RuntimeError):
@@ -29,37 +54,49 @@ class TrackingError(RuntimeError):
 
 
 class TrackingWriter:
-    def __init__(self, tracking_uri: str) -> None:
+    def __init__(self, tracking_uri: str, retry_seconds: float | None = None) -> None:
         ctx = mp.get_context("spawn")
         self.tracking_uri = tracking_uri
+        self.retry_seconds = default_retry_seconds() if retry_seconds is None else float(retry_seconds)
         self._inbox = ctx.Queue()
         self._outbox = ctx.Queue()
         self._process = ctx.Process(
-            target=_writer_main, args=(tracking_uri, self._inbox, self._outbox, os.getpid()), daemon=True,
-            name="pgservice-tracking-writer",
+            target=_writer_main, args=(tracking_uri, self._inbox, self._outbox, os.getpid(), self.retry_seconds),
+            daemon=True, name="pgservice-tracking-writer",
         )
         self._process.start()
         self._barriers = 0
         self.closed = False
-        self.info: dict[str, dict[str, str]] = {}  # per key: what adopt read from the run
+        self.failed = False  # a write failed for good: this writer writes nothing more
+        self.info: dict[str, dict[str, str]] = {}  # per key: the pgservice./model_uri. tags adopt read
+        self.latest: dict[str, dict[str, int]] = {}  # per adopted key: metric -> latest step logged
+
+    @property
+    def usable(self) -> bool:
+        return not (self.closed or self.failed) and self._process.is_alive()
 
     def send(self, *op: Any) -> None:
         self._inbox.put(op)
 
-    def barrier(self, timeout: float = 600.0) -> dict[str, str]:
+    def barrier(self, timeout: float | None = None) -> dict[str, str]:
         """Wait until everything sent so far is written; return the key -> run id map."""
         self._barriers += 1
         token = self._barriers
         self.send("barrier", token)
         while True:
-            kind, got, runs, errors = self._receive(timeout)
+            try:
+                kind, got, runs, errors = self._receive(self._timeout(timeout))
+            except TrackingError:
+                self.failed = True
+                raise
             if kind == "barrier" and got[0] == token:
-                self.info = got[1]
+                self.info, self.latest = got[1], got[2]
                 if errors:
+                    self.failed = True
                     raise TrackingError(errors[0])
                 return runs
 
-    def close(self, timeout: float = 600.0) -> dict[str, str]:
+    def close(self, timeout: float | None = None) -> dict[str, str]:
         """Write everything still queued, stop the writer, return the key -> run id map."""
         if self.closed:
             return {}
@@ -67,7 +104,7 @@ class TrackingWriter:
         self.send("stop", None)
         try:
             while True:
-                kind, _, runs, errors = self._receive(timeout)
+                kind, _, runs, errors = self._receive(self._timeout(timeout))
                 if kind == "stopped":
                     break
         finally:
@@ -75,8 +112,20 @@ class TrackingWriter:
             if self._process.is_alive():
                 self._process.kill()
         if errors:
+            self.failed = True
             raise TrackingError(errors[0])
         return runs
+
+    def kill(self) -> None:
+        """Stop a failed writer without waiting for its queue."""
+        self.closed = True
+        if self._process.is_alive():
+            self._process.kill()
+        self._process.join(timeout=10)
+
+    def _timeout(self, timeout: float | None) -> float:
+        # Long enough for one outage window plus the writes queued behind it.
+        return timeout if timeout is not None else self.retry_seconds + 600.0
 
     def _receive(self, timeout: float):
         deadline = time.monotonic() + timeout
@@ -93,22 +142,27 @@ class TrackingWriter:
 # -- the writer process -------------------------------------------------------------------
 
 
-def _writer_main(tracking_uri: str, inbox, outbox, parent_pid: int) -> None:
+def _writer_main(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
     profile_to = os.environ.get("PGSERVICE_WRITER_PROFILE")
     if profile_to:  # a cProfile of the writer, for benchmarks/RESULTS.md
         import cProfile
 
-        cProfile.runctx("_writer_loop(tracking_uri, inbox, outbox, parent_pid)", globals(), locals(), profile_to)
+        cProfile.runctx("_writer_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds)", globals(), locals(),
+                        profile_to)
     else:
-        _writer_loop(tracking_uri, inbox, outbox, parent_pid)
+        _writer_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds)
 
 
-def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int) -> None:
+def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
     import logging
 
     logging.getLogger("mlflow").setLevel(logging.WARNING)
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
-    handler = _Handler(tracking_uri)
+    # pgservice retries (below, with its own window); MLflow's client would otherwise retry
+    # each HTTP call for ~4 minutes by itself, and wait 120 s on a server that hangs.
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
+    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+    handler = _Handler(tracking_uri, retry_seconds)
     while True:
         try:
             op = inbox.get(timeout=1.0)
@@ -121,29 +175,86 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int) -> None:
             outbox.put(("stopped", None, dict(handler.runs), list(handler.errors)))
             return
         if kind == "barrier":
-            outbox.put(("barrier", (op[1], dict(handler.info)), dict(handler.runs), list(handler.errors)))
+            outbox.put(("barrier", (op[1], dict(handler.info), dict(handler.latest)), dict(handler.runs),
+                        list(handler.errors)))
             continue
-        try:
-            getattr(handler, f"op_{kind}")(*op[1:])
-        except Exception as err:  # noqa: BLE001 - reported to the trainer, writing goes on
-            detail = str(err).splitlines()[0] if str(err) else type(err).__name__
-            handler.errors.append(f"tracking: {kind} failed: {type(err).__name__}: {detail}")
-            handler.log.debug(traceback.format_exc())
+        handler.apply(kind, op[1:])
+
+
+def transient(err: BaseException) -> bool:
+    """Would the same write succeed later (server down or busy), as opposed to never?"""
+    from mlflow.exceptions import MlflowException
+
+    if isinstance(err, MlflowException):
+        return err.error_code not in PERMANENT_CODES
+    import requests
+    import sqlalchemy.exc
+
+    return isinstance(err, (OSError, requests.RequestException, sqlalchemy.exc.OperationalError))
+
+
+def _first_line(err: BaseException) -> str:
+    text = " ".join(str(err).split())
+    return (text[:300] if text else type(err).__name__)
 
 
 class _Handler:
-    def __init__(self, tracking_uri: str) -> None:
+    def __init__(self, tracking_uri: str, retry_seconds: float = RETRY_SECONDS) -> None:
         import logging
 
         from mlflow import MlflowClient
 
         self.log = logging.getLogger("pgservice.tracking")
         self.uri = tracking_uri
+        self.retry_seconds = retry_seconds
         self.client = MlflowClient(tracking_uri)
         self.runs: dict[str, str] = {}
         self.info: dict[str, dict[str, str]] = {}
+        self.latest: dict[str, dict[str, int]] = {}
         self.experiments: dict[str, str] = {}
         self.errors: list[str] = []
+        self.retrying = False  # the current op was tried before (create looks for its token)
+        self.retried_ops = 0  # ops that succeeded after at least one transient failure
+
+    def apply(self, kind: str, args: tuple) -> None:
+        """Make one write, retrying transient failures for up to retry_seconds."""
+        if self.errors:
+            if kind == "end":  # still try to mark runs ended, once, quietly
+                try:
+                    self.op_end(*args)
+                except Exception:  # noqa: BLE001
+                    pass
+            return
+        first_failure = None
+        delay = 0.25
+        self.retrying = False
+        while True:
+            try:
+                getattr(self, f"op_{kind}")(*args)
+            except Exception as err:  # noqa: BLE001 - classified below, reported via barrier()
+                self.log.debug(traceback.format_exc())
+                now = time.monotonic()
+                if not transient(err):
+                    self.errors.append(f"tracking: {kind} failed: {type(err).__name__}: {_first_line(err)}")
+                    return
+                if first_failure is None:
+                    first_failure = now
+                    print(f"pgservice tracking: {self.uri} failed ({_first_line(err)[:120]}); retrying for up to "
+                          f"{self.retry_seconds:.0f} s, later writes wait in order", file=sys.stderr, flush=True)
+                if now - first_failure >= self.retry_seconds:
+                    self.errors.append(
+                        f"tracking: {kind} failed: the tracking server at {self.uri} did not take writes for "
+                        f"{self.retry_seconds:.0f} s ({type(err).__name__}: {_first_line(err)})")
+                    return
+                time.sleep(min(delay, max(0.0, first_failure + self.retry_seconds - now)))
+                delay = min(delay * 2, 5.0)
+                self.retrying = True
+                continue
+            if first_failure is not None:
+                self.retried_ops += 1
+                print(f"pgservice tracking: {self.uri} took writes again after "
+                      f"{time.monotonic() - first_failure:.1f} s", file=sys.stderr, flush=True)
+            return
 
     def _experiment(self, name: str) -> str:
         if name not in self.experiments:
@@ -156,10 +267,17 @@ class _Handler:
                   tags: dict[str, str], params: dict[str, str]) -> None:
         from mlflow.entities import Param
 
+        token = tags.setdefault(TOKEN_TAG, uuid.uuid4().hex)  # kept in the op's args across retries
         tags = dict(tags)
         if parent is not None:
             tags[PARENT_TAG] = self.runs.get(parent, parent)
-        run = self.client.create_run(self._experiment(experiment), run_name=run_name, tags=tags)
+        exp_id = self._experiment(experiment)
+        run = None
+        if self.retrying:  # an earlier attempt may have created the run before failing
+            found = self.client.search_runs([exp_id], filter_string=f"tags.`{TOKEN_TAG}` = '{token}'", max_results=1)
+            run = found[0] if found else None
+        if run is None:
+            run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
         self.runs[key] = run.info.run_id
         items = [Param(k, v) for k, v in params.items()]
         for i in range(0, len(items), 100):
@@ -169,7 +287,9 @@ class _Handler:
         """Continue in an existing run (a resumed trial): mark it RUNNING again."""
         self.runs[key] = run_id
         run = self.client.get_run(run_id)
-        self.info[key] = {k: v for k, v in run.data.tags.items() if k.startswith("pgservice.")}
+        self.info[key] = {k: v for k, v in run.data.tags.items() if k.startswith(("pgservice.", "model_uri."))}
+        # The latest step of every metric: a restored trial does not send those steps again.
+        self.latest[key] = {m.key: int(m.step) for m in run.data._metric_objs}
         self.client.update_run(run_id, status="RUNNING")
 
     def op_purge(self, experiment: str, tags: dict[str, str]) -> None:
