@@ -47,6 +47,12 @@ class MlflowServer:
             time.sleep(0.5)
         raise RuntimeError(f"mlflow server did not come up: {self.log.read_text()[-2000:]}")
 
+    def kill(self) -> None:
+        """SIGKILL the server and its workers (a crash); start() brings it back on the same port."""
+        if self.proc and self.proc.poll() is None:
+            os.killpg(self.proc.pid, 9)
+            self.proc.wait()
+
     def stop(self) -> None:
         if self.proc and self.proc.poll() is None:
             os.killpg(self.proc.pid, 15)

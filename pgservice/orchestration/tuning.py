@@ -230,14 +230,25 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
             metrics["repetitions_json"] = json.dumps(full)
             tracker.finish_set(rows, extra_metrics={"objective": score, "wall_seconds": trainer.elapsed},
                                tags={"trial_id": trial_id})
-        tracker.queued.append(("metrics", "set", [("objective", score, int(time.time() * 1000), trainer.updates)]))
+        stamp = int(time.time() * 1000)
+        tracker.queued.append(("metrics", "set", [("objective", score, stamp, trainer.updates)]))
         tracker.commit()  # MLflow now holds exactly what this checkpoint holds
+        # Time this trial's writes waited for the tracking server (an outage ridden out).
+        outage = writer.stats["outage_seconds"] - outage_base
+        metrics["tracking_outage_seconds"] = outage
+        if outage > logged_outage[0]:
+            logged_outage[0] = outage
+            tracker.queued.append(("metrics", "set", [("tracking_outage_seconds", outage, stamp, trainer.updates)]))
+            if final:
+                tracker.commit()
         d = Path(tempfile.mkdtemp(prefix="pgservice-ckpt-"))
         _save_trial_state(d / CHECKPOINT_FILE, {"trainer": trainer.state_dict(), "runs": runs,
                                                  "episodes": events.episodes, "restores": restores})
         tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
         shutil.rmtree(d, ignore_errors=True)
 
+    outage_base = writer.stats["outage_seconds"]
+    logged_outage = [0.0]
     fault = _Fault(sweep.extra.get("fault"), first_attempt=state is None)
     setup_seconds = time.perf_counter() - entered
     try:
@@ -576,6 +587,7 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     wall = time.perf_counter() - started
     entries = sweep_table(grid, names)
     _reconcile(client, spec, "KILLED")
+    _drop_superseded(client, spec, {e["trial_id"] for e in entries})
     described = spec.plan().variants if spec.kind == "ablation" else spec.space().describe()
     summary = {"sweep": spec.name, "kind": spec.kind, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
                "space": described, "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
@@ -610,6 +622,27 @@ def _reconcile(client, spec: SweepSpec, status: str) -> None:
     )
     for run in runs:
         client.set_terminated(run.info.run_id, status)
+
+
+def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str]) -> None:
+    """Delete the runs of trials Tune no longer knows (soft delete: MLflow keeps them, deleted).
+
+    A trial that started after the driver's last experiment snapshot and then the driver was
+    killed is unknown to the resumed sweep: the restored searcher suggests the same set again
+    under a new trial id, which trains it again with the same seeds. The old trial's runs are
+    then duplicates, and the sweep keeps exactly its planned trials.
+    """
+    exp = client.get_experiment_by_name(spec.experiment)
+    if exp is None:
+        return
+    runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`pgservice.sweep` = '{spec.sweep_run_id}'",
+                              max_results=50000)
+    stale = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"} - trial_ids
+    stale.discard(None)
+    for run in runs:
+        if run.data.tags.get("trial_id") in stale:
+            client.set_tag(run.info.run_id, "pgservice.superseded", "a resumed sweep trained this set again")
+            client.delete_run(run.info.run_id)
 
 
 def register_best(client, spec: SweepSpec, best: dict[str, Any]) -> dict[str, Any] | None:

@@ -70,6 +70,8 @@ class TrackingWriter:
         self.failed = False  # a write failed for good: this writer writes nothing more
         self.info: dict[str, dict[str, str]] = {}  # per key: the pgservice./model_uri. tags adopt read
         self.latest: dict[str, dict[str, int]] = {}  # per adopted key: metric -> latest step logged
+        # Writes that went through only after retrying, and the seconds spent waiting for them.
+        self.stats: dict[str, float] = {"retried_writes": 0, "outage_seconds": 0.0}
 
     @property
     def usable(self) -> bool:
@@ -90,7 +92,7 @@ class TrackingWriter:
                 self.failed = True
                 raise
             if kind == "barrier" and got[0] == token:
-                self.info, self.latest = got[1], got[2]
+                self.info, self.latest, self.stats = got[1], got[2], got[3]
                 if errors:
                     self.failed = True
                     raise TrackingError(errors[0])
@@ -175,7 +177,8 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
             outbox.put(("stopped", None, dict(handler.runs), list(handler.errors)))
             return
         if kind == "barrier":
-            outbox.put(("barrier", (op[1], dict(handler.info), dict(handler.latest)), dict(handler.runs),
+            stats = {"retried_writes": handler.retried_ops, "outage_seconds": handler.outage_seconds}
+            outbox.put(("barrier", (op[1], dict(handler.info), dict(handler.latest), stats), dict(handler.runs),
                         list(handler.errors)))
             continue
         handler.apply(kind, op[1:])
@@ -215,6 +218,7 @@ class _Handler:
         self.errors: list[str] = []
         self.retrying = False  # the current op was tried before (create looks for its token)
         self.retried_ops = 0  # ops that succeeded after at least one transient failure
+        self.outage_seconds = 0.0  # time those ops spent failing before they went through
 
     def apply(self, kind: str, args: tuple) -> None:
         """Make one write, retrying transient failures for up to retry_seconds."""
@@ -251,9 +255,11 @@ class _Handler:
                 self.retrying = True
                 continue
             if first_failure is not None:
+                waited = time.monotonic() - first_failure
                 self.retried_ops += 1
-                print(f"pgservice tracking: {self.uri} took writes again after "
-                      f"{time.monotonic() - first_failure:.1f} s", file=sys.stderr, flush=True)
+                self.outage_seconds += waited
+                print(f"pgservice tracking: {self.uri} took writes again after {waited:.1f} s", file=sys.stderr,
+                      flush=True)
             return
 
     def _experiment(self, name: str) -> str:
