@@ -342,6 +342,8 @@ def main() -> None:
     """Entry point: one-line errors with exit status 2 for bad input, no tracebacks."""
     import logging
 
+    from pgservice.tracking.writer import TrackingError
+
     logging.getLogger("mlflow").setLevel(logging.WARNING)
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
@@ -352,6 +354,9 @@ def main() -> None:
     except ConfigError as err:
         print(f"{prefix}: error: {err}", file=sys.stderr)
         sys.exit(2)
+    except TrackingError as err:  # MLflow could not take the writes (see README: reliability)
+        print(f"{prefix}: error: {err}", file=sys.stderr)
+        sys.exit(1)
     except click_exceptions.NoArgsIsHelpError:
         sys.exit(0)
     except click_exceptions.UsageError as err:
