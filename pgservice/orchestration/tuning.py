@@ -544,8 +544,19 @@ def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
 
 
 def _trial_id(res) -> str | None:
+    """Tune's id of the trial behind a result that reported nothing (it failed first)."""
     path = getattr(res, "path", None) or ""
-    return Path(path).name if path else None
+    return _TRIAL_IDS.get(path) or (Path(path).name if path else None)
+
+
+_TRIAL_IDS: dict[str, str] = {}  # trial path -> trial id, from the last result grid
+
+
+def _remember_trial_ids(grid) -> set[str]:
+    """All trial ids of a result grid (from Tune's trials, which results without metrics lack)."""
+    trials = getattr(getattr(grid, "_experiment_analysis", None), "trials", None) or []
+    _TRIAL_IDS.update({str(t.path): t.trial_id for t in trials})
+    return {t.trial_id for t in trials}
 
 
 def _plain(v):
@@ -585,9 +596,10 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             _reconcile(client, spec, "KILLED" if status == "KILLED" else "FAILED")
             client.set_terminated(spec.sweep_run_id, status)
     wall = time.perf_counter() - started
+    known = _remember_trial_ids(grid)
     entries = sweep_table(grid, names)
     _reconcile(client, spec, "KILLED")
-    _drop_superseded(client, spec, {e["trial_id"] for e in entries})
+    _drop_superseded(client, spec, known | {e["trial_id"] for e in entries}, entries)
     described = spec.plan().variants if spec.kind == "ablation" else spec.space().describe()
     summary = {"sweep": spec.name, "kind": spec.kind, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
                "space": described, "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
@@ -624,7 +636,15 @@ def _reconcile(client, spec: SweepSpec, status: str) -> None:
         client.set_terminated(run.info.run_id, status)
 
 
-def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str]) -> None:
+def _same(value):
+    """A param as MLflow (a string) or Tune (a number) holds it, comparable either way."""
+    try:
+        return round(float(value), 12)
+    except (TypeError, ValueError):
+        return str(value)
+
+
+def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str], entries: list[dict[str, Any]]) -> None:
     """Delete the runs of trials Tune no longer knows (soft delete: MLflow keeps them, deleted).
 
     A trial that started after the driver's last experiment snapshot and then the driver was
@@ -637,7 +657,11 @@ def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str]) -> None:
         return
     runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`pgservice.sweep` = '{spec.sweep_run_id}'",
                               max_results=50000)
-    stale = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"} - trial_ids
+    names = spec.param_names()
+    trained = [tuple(_same(e["params"].get(n)) for n in names) for e in entries]
+    stale = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"
+             and r.data.tags.get("trial_id") not in trial_ids
+             and tuple(_same(r.data.params.get(n)) for n in names) in trained}  # its set was trained again
     stale.discard(None)
     for run in runs:
         if run.data.tags.get("trial_id") in stale:
