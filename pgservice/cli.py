@@ -149,11 +149,13 @@ def tune(
     storage: Optional[Path] = typer.Option(None, envvar="PGSERVICE_STORAGE", help="where Tune keeps its state [./tune_results]"),
     resume: Optional[str] = typer.Option(None, help="continue the interrupted sweep of this name"),
     confirm: int = typer.Option(0, help="retrain the winner on this many fresh seeds"),
-    checkpoint_seconds: float = typer.Option(20.0, "--checkpoint-seconds", help="trial checkpoint period"),
+    checkpoint_seconds: Optional[float] = typer.Option(None, "--checkpoint-seconds",
+                                                      help="trial checkpoint period [20; --resume: the sweep's]"),
     max_failures: int = typer.Option(2, "--max-failures", help="retries of a failed trial from its checkpoint"),
-    tracking_retry_seconds: float = typer.Option(
-        300.0, "--tracking-retry-seconds", envvar="PGSERVICE_TRACKING_RETRY_SECONDS",
-        help="how long a trial keeps retrying writes while the MLflow server is down before it fails"),
+    tracking_retry_seconds: Optional[float] = typer.Option(
+        None, "--tracking-retry-seconds", envvar="PGSERVICE_TRACKING_RETRY_SECONDS",
+        help="how long a trial keeps retrying writes while the MLflow server is down before it fails "
+             "[300; --resume: the sweep's]"),
     output: Optional[Path] = typer.Option(None, help="write the sweep table JSON here"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
@@ -179,9 +181,9 @@ def tune(
         _fail(f"--max-concurrent: must be at least 1 (got {max_concurrent})")
     if max_failures < 0:
         _fail(f"--max-failures: must be >= 0 (got {max_failures})")
-    if not tracking_retry_seconds >= 0:
+    if tracking_retry_seconds is not None and not tracking_retry_seconds >= 0:
         _fail(f"--tracking-retry-seconds: must be >= 0 (got {tracking_retry_seconds})")
-    if not checkpoint_seconds >= 0:
+    if checkpoint_seconds is not None and not checkpoint_seconds >= 0:
         _fail(f"--checkpoint-seconds: must be >= 0 (got {checkpoint_seconds})")
     output = check_output_path(output)
     storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
@@ -195,7 +197,11 @@ def tune(
         try:
             fields = json.loads(spec_file.read_text())
             # Resume where the sweep was found (a sweep directory may have been moved).
-            spec = tuning.SweepSpec(**{**fields, "storage": str(storage)})
+            # Trial-side settings given again on the command line apply to the resumed trials
+            # (--max-failures is Tune's, fixed when the sweep started).
+            given = {k: v for k, v in {"tracking_retry_seconds": tracking_retry_seconds,
+                                       "checkpoint_seconds": checkpoint_seconds}.items() if v is not None}
+            spec = tuning.SweepSpec(**{**fields, "storage": str(storage), **given})
         except (ValueError, TypeError) as err:
             _fail(f"--resume: {spec_file} is corrupt ({type(err).__name__})")
         check_reachable(spec.tracking_uri)
@@ -220,8 +226,9 @@ def tune(
         fields = dict(name=sweep_name, algo=algo, space_file=str(Path(file).resolve()), search=search,
                       num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
-                      checkpoint_seconds=checkpoint_seconds, log_models=log_models, max_failures=max_failures,
-                      tracking_retry_seconds=tracking_retry_seconds,
+                      checkpoint_seconds=20.0 if checkpoint_seconds is None else checkpoint_seconds,
+                      log_models=log_models, max_failures=max_failures,
+                      tracking_retry_seconds=300.0 if tracking_retry_seconds is None else tracking_retry_seconds,
                       max_concurrent=max_concurrent, command=" ".join(sys.argv))
         if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
             fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}

@@ -164,53 +164,111 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
     import ray
     from ray import tune
 
-    from pgservice.engine.trainer import FanOutReporter, Trainer
-    from pgservice.tracking.mlflow_runs import MlflowReporter
-
     sweep = SweepSpec(**spec)
     config = sweep.config_for(point)
     variant = point.get("variant") if sweep.kind == "ablation" else None
-    context = tune.get_context()
-    trial_id = context.get_trial_id()
+    trial_id = tune.get_context().get_trial_id()
     node_id = ray.get_runtime_context().get_node_id()
     writer = _shared_writer(sweep.tracking_uri, sweep.tracking_retry_seconds)
-    events = _Events()
+    outage_base = writer.stats["outage_seconds"]  # before this attempt's first write
     checkpoint = tune.get_checkpoint()
     state = None
     if checkpoint is not None:
         with checkpoint.as_directory() as d:
             state = load_trial_state(Path(d) / CHECKPOINT_FILE)
-    if state is None:
-        # A trial restarting without a checkpoint replaces any runs an earlier attempt left.
-        writer.send("purge", sweep.experiment, {"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id})
-        extra_tags = {"variant": variant} if variant else {}
-        tracker = MlflowReporter.start(
-            writer, sweep.experiment, config, parent=sweep.sweep_run_id, run_name=variant or f"trial-{trial_id}",
-            tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id, "pgservice.node_id": node_id,
-                  **extra_tags},
-            log_models=sweep.log_models, deferred=True, kind="trial",
-            rep_tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": trial_id},
-        )
-        runs = tracker.commit()
-        trainer = Trainer(config, FanOutReporter([tracker, events]))
-    else:
-        runs = state["runs"]
-        trainer = Trainer(config, None)
-        trainer.load_state_dict(state["trainer"])
-        finished = set(trainer.results)
-        tracker = MlflowReporter.adopt(writer, config, runs, finished, log_models=sweep.log_models, deferred=True)
-        writer.barrier()
-        committed = int(writer.info.get("set", {}).get("pgservice.committed_update", "0"))
-        tracker.skip_until_update = committed
-        tracker.logged_steps, tracker.logged_tags = dict(writer.latest), dict(writer.info)
-        tracker.current_update = trainer.updates
-        trainer.reporter = FanOutReporter([tracker, events])
-        events.episodes = state.get("episodes", 0)
-        tracker.queued.append(("tags", "set", {"pgservice.restored": str(state.get("restores", 0) + 1)}))
-    tracker.queued.append(("tags", "set", {"pgservice.node_id": node_id}))
-    restores = 0 if state is None else state.get("restores", 0) + 1
+    trial = _TrialRun(sweep, config, trial_id, node_id, writer, state, variant, outage_base)
+    try:
+        trial.open()
+        trial.setup_seconds = time.perf_counter() - entered
+        trial.train()
+    except BaseException as err:
+        # Mark the trial's runs FAILED (KILLED when Tune stops the trial); a retry from the
+        # checkpoint adopts them again.
+        stopped = isinstance(err, (StopIteration, KeyboardInterrupt)) or (
+            isinstance(err, SystemExit) and err.code in (0, None))
+        trial.end_runs("KILLED" if stopped else "FAILED")
+        raise
+    finally:
+        if trial.trainer is not None:
+            trial.trainer.pool.close()
 
-    def report(final: bool) -> None:
+
+class _TrialRun:
+    """One attempt of a trial: opens (or adopts) its MLflow runs, trains, reports, checkpoints."""
+
+    def __init__(self, sweep: SweepSpec, config, trial_id: str, node_id: str, writer, state, variant,
+                 outage_base: float) -> None:
+        self.sweep, self.config, self.trial_id, self.node_id = sweep, config, trial_id, node_id
+        self.writer, self.state, self.variant = writer, state, variant
+        self.events = _Events()
+        self.tracker = None
+        self.trainer = None
+        self.runs: dict[str, str] = dict(state["runs"]) if state else {}
+        self.restores = 0 if state is None else state.get("restores", 0) + 1
+        # Seconds this trial's writes waited for the tracking server, over all its attempts.
+        self.outage_prior = float(state.get("outage_seconds", 0.0)) if state else 0.0
+        self.outage_base = outage_base
+        self.logged_outage = 0.0
+        self.setup_seconds = 0.0
+
+    def outage(self) -> float:
+        return self.outage_prior + self.writer.stats["outage_seconds"] - self.outage_base
+
+    def open(self) -> None:
+        from pgservice.engine.trainer import FanOutReporter, Trainer
+        from pgservice.tracking.mlflow_runs import MlflowReporter
+
+        sweep, writer, state = self.sweep, self.writer, self.state
+        if state is None:
+            # A trial restarting without a checkpoint replaces any runs an earlier attempt left.
+            writer.send("purge", sweep.experiment, {"pgservice.sweep": sweep.sweep_run_id, "trial_id": self.trial_id})
+            extra_tags = {"variant": self.variant} if self.variant else {}
+            self.tracker = MlflowReporter.start(
+                writer, sweep.experiment, self.config, parent=sweep.sweep_run_id,
+                run_name=self.variant or f"trial-{self.trial_id}",
+                tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": self.trial_id,
+                      "pgservice.node_id": self.node_id, **extra_tags},
+                log_models=sweep.log_models, deferred=True, kind="trial",
+                rep_tags={"pgservice.sweep": sweep.sweep_run_id, "trial_id": self.trial_id},
+            )
+            self.runs = self.tracker.commit()
+            self.trainer = Trainer(self.config, FanOutReporter([self.tracker, self.events]))
+        else:
+            trainer = self.trainer = Trainer(self.config, None)
+            trainer.load_state_dict(state["trainer"])
+            tracker = self.tracker = MlflowReporter.adopt(writer, self.config, self.runs, set(trainer.results),
+                                                          log_models=sweep.log_models, deferred=True)
+            writer.barrier()
+            committed = int(writer.info.get("set", {}).get("pgservice.committed_update", "0"))
+            tracker.skip_until_update = committed
+            tracker.logged_steps, tracker.logged_tags = dict(writer.latest), dict(writer.info)
+            tracker.current_update = trainer.updates
+            trainer.reporter = FanOutReporter([tracker, self.events])
+            self.events.episodes = state.get("episodes", 0)
+            tracker.queued.append(("tags", "set", {"pgservice.restored": str(self.restores)}))
+        self.tracker.queued.append(("tags", "set", {"pgservice.node_id": self.node_id}))
+
+    def train(self) -> None:
+        fault = _Fault(self.sweep.extra.get("fault"), first_attempt=self.state is None)
+        last = time.monotonic()
+        while self.trainer.step():
+            fault.maybe(self.trainer)
+            if time.monotonic() - last >= self.sweep.checkpoint_seconds:
+                self.report(final=False)
+                last = time.monotonic()
+        self.report(final=True)
+
+    def _queue_outage(self, stamp: int) -> None:
+        outage = self.outage()
+        if outage > self.logged_outage:
+            self.logged_outage = outage
+            self.tracker.queued.append(("metrics", "set", [("tracking_outage_seconds", outage, stamp,
+                                                            self.trainer.updates)]))
+
+    def report(self, final: bool) -> None:
+        from ray import tune
+
+        trainer, tracker, runs = self.trainer, self.tracker, self.runs
         rows = [r.as_dict() for r in trainer.ordered_results()]
         score, solved, mean_val = objective_of(rows)
         metrics = {
@@ -218,64 +276,51 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
             "solved": solved,
             "mean_validation_return": mean_val,
             "finished_repetitions": len(rows),
-            "episodes": events.episodes,
+            "episodes": self.events.episodes,
             "mlflow_run_id": runs["set"],
-            "pgservice_node_id": node_id,
+            "pgservice_node_id": self.node_id,
             "complete": final,
             "trainer_seconds": trainer.elapsed,
-            "setup_seconds": setup_seconds,
+            "setup_seconds": self.setup_seconds,
         }
         if final:
             full = [r | {"mlflow_run_id": runs.get(f"rep{r.get('index', i)}")} for i, r in enumerate(rows)]
             metrics["repetitions_json"] = json.dumps(full)
-            tracker.finish_set(rows, extra_metrics={"objective": score, "wall_seconds": trainer.elapsed},
-                               tags={"trial_id": trial_id})
+            # The objective itself is logged below, at step = updates, as at every report.
+            tracker.finish_set(rows, extra_metrics={"wall_seconds": trainer.elapsed}, tags={"trial_id": self.trial_id})
         stamp = int(time.time() * 1000)
         tracker.queued.append(("metrics", "set", [("objective", score, stamp, trainer.updates)]))
+        self._queue_outage(stamp)
         tracker.commit()  # MLflow now holds exactly what this checkpoint holds
-        # Time this trial's writes waited for the tracking server (an outage ridden out).
-        outage = writer.stats["outage_seconds"] - outage_base
-        metrics["tracking_outage_seconds"] = outage
-        if outage > logged_outage[0]:
-            logged_outage[0] = outage
-            tracker.queued.append(("metrics", "set", [("tracking_outage_seconds", outage, stamp, trainer.updates)]))
-            if final:
-                tracker.commit()
+        if final and self.outage() > self.logged_outage:
+            self._queue_outage(stamp)  # the final commit itself waited
+            tracker.commit()
+        metrics["tracking_outage_seconds"] = self.outage()
         d = Path(tempfile.mkdtemp(prefix="pgservice-ckpt-"))
         _save_trial_state(d / CHECKPOINT_FILE, {"trainer": trainer.state_dict(), "runs": runs,
-                                                 "episodes": events.episodes, "restores": restores})
+                                                 "episodes": self.events.episodes, "restores": self.restores,
+                                                 "outage_seconds": self.outage()})
         tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
         shutil.rmtree(d, ignore_errors=True)
 
-    outage_base = writer.stats["outage_seconds"]
-    logged_outage = [0.0]
-    fault = _Fault(sweep.extra.get("fault"), first_attempt=state is None)
-    setup_seconds = time.perf_counter() - entered
-    try:
-        last = time.monotonic()
-        while trainer.step():
-            fault.maybe(trainer)
-            if time.monotonic() - last >= sweep.checkpoint_seconds:
-                report(final=False)
-                last = time.monotonic()
-        report(final=True)
-    except BaseException as err:
-        # Mark the trial's runs FAILED (KILLED when Tune stops the trial); a retry from the
-        # checkpoint adopts them again.
-        stopped = isinstance(err, (StopIteration, KeyboardInterrupt)) or (
-            isinstance(err, SystemExit) and err.code in (0, None))
-        status = "KILLED" if stopped else "FAILED"
+    def end_runs(self, status: str) -> None:
+        """End the attempt's open runs with status (tried once if the writer has failed)."""
         try:
-            tracker.queued.clear()
-            for key in sorted(tracker.open):
-                writer.send("end", key, status)
-            writer.send("end", "set", status)
-            writer.barrier(timeout=60)
+            if self.tracker is not None:
+                self.tracker.queued.clear()
+                keys = sorted(self.tracker.open)
+            else:
+                keys = sorted(k for k in self.runs if k != "set")
+                for key in keys:
+                    self.writer.send("known", key, self.runs[key])
+                if "set" in self.runs:
+                    self.writer.send("known", "set", self.runs["set"])
+            for key in keys:
+                self.writer.send("end", key, status)
+            self.writer.send("end", "set", status)
+            self.writer.barrier(timeout=60)
         except Exception:  # noqa: BLE001 - the trial's own error is the one to surface
             pass
-        raise
-    finally:
-        trainer.pool.close()
 
 
 class _Fault:
@@ -501,7 +546,12 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
 
 def check_checkpoints(tuner) -> None:
     """Before resuming: every checkpoint a trial will restore from must load (weights_only)."""
-    for res in tuner.get_results():
+    try:
+        results = list(tuner.get_results())
+    except Exception as err:  # noqa: BLE001 - Tune could not read its own experiment state
+        words = " ".join(str(err).split())[:200] or type(err).__name__
+        raise ConfigError(f"--resume: Tune's trial states cannot be restored ({words})") from None
+    for res in results:
         if (res.metrics or {}).get("complete") or res.checkpoint is None:
             continue
         path = Path(res.checkpoint.path) / CHECKPOINT_FILE
@@ -598,6 +648,9 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     wall = time.perf_counter() - started
     known = _remember_trial_ids(grid)
     entries = sweep_table(grid, names)
+    for entry in entries:  # an errored trial's runs are FAILED, whatever its last attempt managed
+        if entry["status"] == "ERROR" and entry["trial_id"]:
+            _reconcile(client, spec, "FAILED", trial_id=entry["trial_id"])
     _reconcile(client, spec, "KILLED")
     _drop_superseded(client, spec, known | {e["trial_id"] for e in entries}, entries)
     described = spec.plan().variants if spec.kind == "ablation" else spec.space().describe()
@@ -622,16 +675,15 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     return summary
 
 
-def _reconcile(client, spec: SweepSpec, status: str) -> None:
-    """No run of the sweep stays RUNNING: end leftovers (killed workers) with status."""
+def _reconcile(client, spec: SweepSpec, status: str, trial_id: str | None = None) -> None:
+    """No run of the sweep (or of one trial) stays RUNNING: end leftovers with status."""
     exp = client.get_experiment_by_name(spec.experiment)
     if exp is None:
         return
-    runs = client.search_runs(
-        [exp.experiment_id],
-        filter_string=f"tags.`pgservice.sweep` = '{spec.sweep_run_id}' and attributes.status = 'RUNNING'",
-        max_results=5000,
-    )
+    query = f"tags.`pgservice.sweep` = '{spec.sweep_run_id}' and attributes.status = 'RUNNING'"
+    if trial_id is not None:
+        query += f" and tags.`trial_id` = '{trial_id}'"
+    runs = client.search_runs([exp.experiment_id], filter_string=query, max_results=5000)
     for run in runs:
         client.set_terminated(run.info.run_id, status)
 
@@ -658,7 +710,7 @@ def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str], entries: list
     runs = client.search_runs([exp.experiment_id], filter_string=f"tags.`pgservice.sweep` = '{spec.sweep_run_id}'",
                               max_results=50000)
     names = spec.param_names()
-    trained = [tuple(_same(e["params"].get(n)) for n in names) for e in entries]
+    trained = [tuple(_same(e["params"].get(n)) for n in names) for e in entries if e["status"] == "TERMINATED"]
     stale = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"
              and r.data.tags.get("trial_id") not in trial_ids
              and tuple(_same(r.data.params.get(n)) for n in names) in trained}  # its set was trained again
@@ -702,7 +754,7 @@ def confirm_winner(spec: SweepSpec, space: SearchSpace, best: dict[str, Any], n:
 
     overrides = {**spec.trial_overrides(), "repetitions": n, "seed": spec.seed + spec.repetitions}
     config = point_to_config(space, best["params"], overrides)
-    writer = TrackingWriter(spec.tracking_uri)
+    writer = TrackingWriter(spec.tracking_uri, retry_seconds=spec.tracking_retry_seconds)
     tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id, run_name="confirm",
                                    tags={"pgservice.sweep": spec.sweep_run_id}, kind="confirm",
                                    rep_tags={"pgservice.sweep": spec.sweep_run_id}, log_models=spec.log_models)

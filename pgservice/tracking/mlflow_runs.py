@@ -249,7 +249,9 @@ class MlflowReporter:
         for key in self.keys:
             self._flush(key)
         if self.deferred:
-            self.queued.append(("tags", "set", {"pgservice.committed_update": str(self.current_update)}))
+            # Never backwards: a restored trial replaying updates MLflow already holds.
+            committed = max(self.current_update, self.skip_until_update)
+            self.queued.append(("tags", "set", {"pgservice.committed_update": str(committed)}))
         for op in self.queued:
             if op[0] == "metrics" and op[1] in self.logged_steps:
                 op = ("metrics", op[1], self._not_logged(op[1], op[2]))

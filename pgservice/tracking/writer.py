@@ -90,6 +90,7 @@ class TrackingWriter:
                 kind, got, runs, errors = self._receive(self._timeout(timeout))
             except TrackingError:
                 self.failed = True
+                self._inbox.cancel_join_thread()
                 raise
             if kind == "barrier" and got[0] == token:
                 self.info, self.latest, self.stats = got[1], got[2], got[3]
@@ -112,6 +113,7 @@ class TrackingWriter:
         finally:
             self._process.join(timeout=30)
             if self._process.is_alive():
+                self._inbox.cancel_join_thread()
                 self._process.kill()
         if errors:
             self.failed = True
@@ -121,6 +123,8 @@ class TrackingWriter:
     def kill(self) -> None:
         """Stop a failed writer without waiting for its queue."""
         self.closed = True
+        # What is still in the pipe will never be read: do not let exit wait for it.
+        self._inbox.cancel_join_thread()
         if self._process.is_alive():
             self._process.kill()
         self._process.join(timeout=10)
@@ -164,7 +168,7 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
     # each HTTP call for ~4 minutes by itself, and wait 120 s on a server that hangs.
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
-    handler = _Handler(tracking_uri, retry_seconds)
+    handler = _Handler(tracking_uri, retry_seconds, parent_pid)
     while True:
         try:
             op = inbox.get(timeout=1.0)
@@ -184,16 +188,24 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
         handler.apply(kind, op[1:])
 
 
+# MLflow error codes of a server that is down, restarting or overloaded (a connection error
+# arrives as INTERNAL_ERROR from MLflow's HTTP client); anything else is permanent.
+TRANSIENT_CODES = frozenset({"INTERNAL_ERROR", "TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED",
+                             "DEADLINE_EXCEEDED", "ABORTED", "RESOURCE_EXHAUSTED"})
+
+
 def transient(err: BaseException) -> bool:
     """Would the same write succeed later (server down or busy), as opposed to never?"""
     from mlflow.exceptions import MlflowException
 
     if isinstance(err, MlflowException):
-        return err.error_code not in PERMANENT_CODES
+        return err.error_code in TRANSIENT_CODES and err.error_code not in PERMANENT_CODES
     import requests
     import sqlalchemy.exc
 
-    return isinstance(err, (OSError, requests.RequestException, sqlalchemy.exc.OperationalError))
+    # Not every OSError: a local PermissionError or a missing directory will not heal.
+    return isinstance(err, (ConnectionError, TimeoutError, requests.ConnectionError, requests.Timeout,
+                            sqlalchemy.exc.OperationalError))
 
 
 def _first_line(err: BaseException) -> str:
@@ -202,7 +214,7 @@ def _first_line(err: BaseException) -> str:
 
 
 class _Handler:
-    def __init__(self, tracking_uri: str, retry_seconds: float = RETRY_SECONDS) -> None:
+    def __init__(self, tracking_uri: str, retry_seconds: float = RETRY_SECONDS, parent_pid: int | None = None) -> None:
         import logging
 
         from mlflow import MlflowClient
@@ -219,20 +231,29 @@ class _Handler:
         self.retrying = False  # the current op was tried before (create looks for its token)
         self.retried_ops = 0  # ops that succeeded after at least one transient failure
         self.outage_seconds = 0.0  # time those ops spent failing before they went through
+        # One window per outage: it starts at the first failure and ends at the next success,
+        # whichever op that is, so a server that flaps cannot stretch a commit without bound.
+        self.outage_since: float | None = None
+        self.parent_pid = parent_pid
 
     def apply(self, kind: str, args: tuple) -> None:
         """Make one write, retrying transient failures for up to retry_seconds."""
         if self.errors:
+            if kind == "known":  # no request: naming a run so that `end` can reach it
+                self.op_known(*args)
             if kind == "end":  # still try to mark runs ended, once, quietly
                 try:
                     self.op_end(*args)
                 except Exception:  # noqa: BLE001
                     pass
             return
-        first_failure = None
         delay = 0.25
         self.retrying = False
         while True:
+            if self.parent_pid is not None and os.getppid() != self.parent_pid:
+                # The trainer died: a retried attempt may already write these runs from a
+                # checkpoint; writing more from here could duplicate what it replays.
+                os._exit(0)
             try:
                 getattr(self, f"op_{kind}")(*args)
             except Exception as err:  # noqa: BLE001 - classified below, reported via barrier()
@@ -241,21 +262,22 @@ class _Handler:
                 if not transient(err):
                     self.errors.append(f"tracking: {kind} failed: {type(err).__name__}: {_first_line(err)}")
                     return
-                if first_failure is None:
-                    first_failure = now
+                if self.outage_since is None:
+                    self.outage_since = now
                     print(f"pgservice tracking: {self.uri} failed ({_first_line(err)[:120]}); retrying for up to "
                           f"{self.retry_seconds:.0f} s, later writes wait in order", file=sys.stderr, flush=True)
-                if now - first_failure >= self.retry_seconds:
+                if now - self.outage_since >= self.retry_seconds:
                     self.errors.append(
                         f"tracking: {kind} failed: the tracking server at {self.uri} did not take writes for "
                         f"{self.retry_seconds:.0f} s ({type(err).__name__}: {_first_line(err)})")
                     return
-                time.sleep(min(delay, max(0.0, first_failure + self.retry_seconds - now)))
+                time.sleep(min(delay, max(0.0, self.outage_since + self.retry_seconds - now)))
                 delay = min(delay * 2, 5.0)
                 self.retrying = True
                 continue
-            if first_failure is not None:
-                waited = time.monotonic() - first_failure
+            if self.outage_since is not None:
+                waited = time.monotonic() - self.outage_since
+                self.outage_since = None
                 self.retried_ops += 1
                 self.outage_seconds += waited
                 print(f"pgservice tracking: {self.uri} took writes again after {waited:.1f} s", file=sys.stderr,

@@ -257,4 +257,6 @@ def test_resume_of_damaged_sweep(home, before, damage, needle, tmp_path):
     proc = run_cli(["tune", "--algo", "reinforce", "--resume", "interrupted", "--no-progress"], h, timeout=300)
     check_one_line_exit_2(proc, needle)
     assert snapshot(h) == state, "a refused resume changed what was already written"
+    # The copy's sweep file still names the original store: that must be untouched too.
+    assert snapshot(home) == before
 

@@ -1,0 +1,84 @@
+"""The tracking writer's retry rules, on real stores: what counts as transient, one outage
+window, nothing written after a write that failed for good, run creation at most once, and
+a restored trial's reporter not re-sending steps MLflow holds."""
+
+from __future__ import annotations
+
+import time
+
+import pytest
+from mlflow.exceptions import MlflowException, RestException
+
+from pgservice.engine.config import build_config
+from pgservice.tracking.mlflow_runs import MlflowReporter
+from pgservice.tracking.writer import TOKEN_TAG, _Handler, transient
+
+
+@pytest.mark.parametrize("err,expected", [
+    (MlflowException("API request to http://x failed with exception ConnectionRefused"), True),
+    (RestException({"error_code": "TEMPORARILY_UNAVAILABLE", "message": "503"}), True),
+    (RestException({"error_code": "RESOURCE_DOES_NOT_EXIST", "message": "no run"}), False),
+    (RestException({"error_code": "INVALID_PARAMETER_VALUE", "message": "bad"}), False),
+    (ConnectionRefusedError(), True),
+    (TimeoutError(), True),
+    (PermissionError("read-only"), False),
+    (ValueError("bug"), False),
+])
+def test_transient_classification(err, expected):
+    assert transient(err) is expected
+
+
+def test_server_down_past_the_window_fails_once_and_writes_nothing_after(tmp_path, monkeypatch):
+    monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")  # as the writer process sets it
+    handler = _Handler("http://127.0.0.1:9", retry_seconds=1.0)  # nothing listens on port 9
+    handler.runs["set"] = "0" * 32
+    started = time.monotonic()
+    handler.apply("tags", ("set", {"a": "1"}))
+    assert 1.0 <= time.monotonic() - started < 10
+    assert len(handler.errors) == 1 and "did not take writes for 1 s" in handler.errors[0]
+    started = time.monotonic()
+    handler.apply("tags", ("set", {"b": "2"}))  # skipped at once: it would leave a gap
+    assert time.monotonic() - started < 0.5 and len(handler.errors) == 1
+
+
+def test_run_creation_is_idempotent_across_retries(tmp_path):
+    handler = _Handler(f"sqlite:///{tmp_path / 'm.db'}")
+    tags = {"pgservice.kind": "trial"}
+    args = ("set", "exp", None, "trial-x", tags, {"sigma": "0.1"})
+    handler.apply("create", args)
+    first = handler.runs["set"]
+    assert TOKEN_TAG in tags  # the token stays in the op's arguments
+    handler.retrying = True  # as if the response to the first attempt had been lost
+    handler.op_create(*args)
+    assert handler.runs["set"] == first
+    exp = handler.client.get_experiment_by_name("exp")
+    assert len(handler.client.search_runs([exp.experiment_id])) == 1
+
+
+class _Recorder:
+    """Collects what a reporter sends, in place of the writer process."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple] = []
+
+    def send(self, *op) -> None:
+        self.sent.append(op)
+
+    def barrier(self) -> dict:
+        return {}
+
+
+def test_restored_reporter_sends_only_steps_past_what_mlflow_holds():
+    config = build_config({"algo": "reinforce", "repetitions": 1, "budget": 100})
+    writer = _Recorder()
+    rep = MlflowReporter(writer, config, deferred=True)
+    rep.logged_steps = {"rep0": {"train_return": 41, "sigma": 40, "train_episodes": 0}}
+    rep.queued.append(("metrics", "rep0", [("train_return", 1.0, 5, s) for s in range(38, 46)]
+                       + [("sigma", 0.1, 5, 40), ("sigma", 0.1, 5, 50), ("train_episodes", 100.0, 5, 0),
+                          ("validation_mean", 480.0, 5, 1)]))
+    rep.queued.append(("metrics", "rep0", [("train_return", 1.0, 5, 30)]))  # all held: not sent
+    rep.commit()
+    metrics = [op for op in writer.sent if op[0] == "metrics"]
+    assert len(metrics) == 1
+    kept = [(m[0], m[3]) for m in metrics[0][2]]
+    assert kept == [("train_return", s) for s in range(42, 46)] + [("sigma", 50), ("validation_mean", 1)]
