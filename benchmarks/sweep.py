@@ -1,7 +1,7 @@
 """Sweep benchmarks: a full default sweep's wall time, and Ray Tune's overhead.
 
     python benchmarks/sweep.py sweep --algo reinforce            # 10 sets x 5 reps, full protocol
-    python benchmarks/sweep.py overhead --algo reinforce --num-samples 4 --budget 3000
+    python benchmarks/sweep.py overhead --algo reinforce --num-samples 4 --budget 3000 --repeat 3
 
 `sweep` runs `pgservice tune --algo ALGO` with the defaults in a scratch directory and
 reports its wall time and per-trial figures. `overhead` runs a sweep with one trial at a
@@ -67,32 +67,57 @@ def sweep(args) -> dict:
     }
 
 
-def overhead(args) -> dict:
+def _overhead_sweep(args) -> tuple[float, dict, list[dict]]:
     cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
     cmd = ["tune", "--algo", args.algo, "--name", "ovh", "--no-progress", "--output", "out.json", "--seed", str(args.seed),
            "--num-samples", str(args.num_samples), "--budget", str(args.budget), "--max-concurrent", "1"]
     tune_wall, _ = pgservice(cmd, cwd)
-    out = json.loads((cwd / "out.json").read_text())
-    trials = trial_times(cwd / "tune_results", "ovh")
-    train_walls = []
-    for i, t in enumerate(out["trials"]):
+    return tune_wall, json.loads((cwd / "out.json").read_text()), trial_times(cwd / "tune_results", "ovh")
+
+
+def _overhead_trains(args, sets: list[dict]) -> list[float]:
+    cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
+    walls = []
+    for i, t in enumerate(sets):
         flags = []
         for k, v in t["params"].items():
             flags += [f"--{k.replace('_', '-')}", str(v)]
         wall, _ = pgservice(["train", "--algo", args.algo, *flags, "--budget", str(args.budget), "--seed", str(args.seed),
                              "--repetitions", str(len(t["repetitions"])), "--no-progress",
                              "--experiment", f"ovh-train-{i}"], cwd)
-        train_walls.append(wall)
-    total_train = sum(train_walls)
+        walls.append(wall)
+    return walls
+
+
+def overhead(args) -> dict:
+    """The sweep against the same sets run by `pgservice train`, --repeat times; from the
+    second pair on the order alternates (trains first), so drift on the machine cancels."""
+    pairs = []
+    sets = None
+    for rep in range(args.repeat):
+        if rep % 2 == 1 and sets is not None:
+            train_walls = _overhead_trains(args, sets)
+            tune_wall, out, trials = _overhead_sweep(args)
+        else:
+            tune_wall, out, trials = _overhead_sweep(args)
+            sets = out["trials"]
+            train_walls = _overhead_trains(args, sets)
+        pairs.append({"tune_wall_seconds": round(tune_wall, 1), "train_walls_seconds": [round(w, 1) for w in train_walls],
+                      "train_total_seconds": round(sum(train_walls), 1),
+                      "ray_overhead_ratio": round(tune_wall / sum(train_walls) - 1.0, 4),
+                      "trial_seconds": [round(t["time_total_s"], 1) for t in trials],
+                      "trial_overhead_seconds": [round(t["time_total_s"] - t["trainer_seconds"], 2) for t in trials],
+                      "trial_setup_seconds": [round(t["setup_seconds"], 2) for t in trials],
+                      "first_report_seconds": [round(t["first_report_s"], 2) for t in trials]})
+    ratios = sorted(p["ray_overhead_ratio"] for p in pairs)
+    tune_total = sum(p["tune_wall_seconds"] for p in pairs)
+    train_total = sum(p["train_total_seconds"] for p in pairs)
     return {
-        "benchmark": "overhead", "algo": args.algo, "sets": len(out["trials"]), "budget": args.budget,
-        "tune_wall_seconds": round(tune_wall, 1), "train_walls_seconds": [round(w, 1) for w in train_walls],
-        "train_total_seconds": round(total_train, 1),
-        "ray_overhead_ratio": round(tune_wall / total_train - 1.0, 4),
-        "trial_seconds": [round(t["time_total_s"], 1) for t in trials],
-        "trial_overhead_seconds": [round(t["time_total_s"] - t["trainer_seconds"], 2) for t in trials],
-        "trial_setup_seconds": [round(t["setup_seconds"], 2) for t in trials],
-        "first_report_seconds": [round(t["first_report_s"], 2) for t in trials],
+        "benchmark": "overhead", "algo": args.algo, "sets": len(sets), "budget": args.budget, "repeat": args.repeat,
+        "ray_overhead_ratio_median": ratios[len(ratios) // 2],
+        "ray_overhead_ratio_pooled": round(tune_total / train_total - 1.0, 4),
+        "ray_overhead_ratios": [p["ray_overhead_ratio"] for p in pairs],
+        "pairs": pairs,
     }
 
 
@@ -103,6 +128,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--num-samples", type=int, default=4)
     ap.add_argument("--budget", type=int, default=3000)
+    ap.add_argument("--repeat", type=int, default=1, help="overhead: sweep/train pairs, alternating order")
     args = ap.parse_args()
     result = sweep(args) if args.mode == "sweep" else overhead(args)
     for k, v in result.items():
