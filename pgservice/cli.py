@@ -187,6 +187,10 @@ def tune(
         _fail(f"--checkpoint-seconds: must be >= 0 (got {checkpoint_seconds})")
     output = check_output_path(output)
     storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
+    # Given on the command line: for a new sweep, or again for a resumed one (else SweepSpec's
+    # defaults, or what the sweep started with).
+    trial_settings = {k: v for k, v in {"tracking_retry_seconds": tracking_retry_seconds,
+                                        "checkpoint_seconds": checkpoint_seconds}.items() if v is not None}
 
     from pgservice.orchestration import tuning
 
@@ -199,9 +203,7 @@ def tune(
             # Resume where the sweep was found (a sweep directory may have been moved).
             # Trial-side settings given again on the command line apply to the resumed trials
             # (--max-failures is Tune's, fixed when the sweep started).
-            given = {k: v for k, v in {"tracking_retry_seconds": tracking_retry_seconds,
-                                       "checkpoint_seconds": checkpoint_seconds}.items() if v is not None}
-            spec = tuning.SweepSpec(**{**fields, "storage": str(storage), **given})
+            spec = tuning.SweepSpec(**{**fields, "storage": str(storage), **trial_settings})
         except (ValueError, TypeError) as err:
             _fail(f"--resume: {spec_file} is corrupt ({type(err).__name__})")
         check_reachable(spec.tracking_uri)
@@ -226,10 +228,8 @@ def tune(
         fields = dict(name=sweep_name, algo=algo, space_file=str(Path(file).resolve()), search=search,
                       num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
-                      checkpoint_seconds=20.0 if checkpoint_seconds is None else checkpoint_seconds,
-                      log_models=log_models, max_failures=max_failures,
-                      tracking_retry_seconds=300.0 if tracking_retry_seconds is None else tracking_retry_seconds,
-                      max_concurrent=max_concurrent, command=" ".join(sys.argv))
+                      log_models=log_models, max_failures=max_failures, max_concurrent=max_concurrent,
+                      command=" ".join(sys.argv), **trial_settings)
         if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
             fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}
         tuning.init_ray(address)  # join (or start) Ray before anything is written to MLflow

@@ -17,9 +17,14 @@ REPO = Path(__file__).resolve().parents[1]
 CLI_DEFAULT_VARS = ("MLFLOW_TRACKING_URI", "RAY_ADDRESS", "PGSERVICE_STORAGE")
 
 
+def cli_env(home: Path) -> dict:
+    """The environment of a CLI subprocess: this one's, without the CLI default variables,
+    with PGSERVICE_HOME (the embedded store and Tune state) at home."""
+    return {**{k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}, "PGSERVICE_HOME": str(home)}
+
+
 def run_cli(args: list[str], cwd: Path, timeout: float = 600, env: dict | None = None) -> subprocess.CompletedProcess:
-    base = {k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}
-    full_env = {**base, "PGSERVICE_HOME": str(cwd), "PYTHONUNBUFFERED": "1", **(env or {})}
+    full_env = {**cli_env(cwd), "PYTHONUNBUFFERED": "1", **(env or {})}
     return subprocess.run(
         [sys.executable, "-m", "pgservice", *args],
         cwd=cwd,

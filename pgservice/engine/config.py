@@ -22,6 +22,11 @@ class ConfigError(ValueError):
     """A config that cannot be used; the message is one line naming the problem."""
 
 
+def one_line(err: BaseException, limit: int = 300) -> str:
+    """An exception's text on one line (whitespace collapsed, cut at limit), or its type."""
+    return " ".join(str(err).split())[:limit] or type(err).__name__
+
+
 class TrainConfig(BaseModel):
     """Everything one hyperparameter set needs. Defaults are SPEC.md's."""
 

@@ -31,9 +31,10 @@ from urllib.parse import urlparse
 
 import numpy as np
 
-from pgservice.engine.config import ConfigError
+from pgservice.engine.config import ConfigError, one_line
 from pgservice.orchestration.space import SearchSpace, load_space, point_to_config
 from pgservice.strict_json import json_safe
+from pgservice.tracking.writer import RETRY_SECONDS
 
 SOLVED_WEIGHT = 1e6
 NO_VALIDATION_SCORE = -1e5
@@ -76,7 +77,7 @@ class SweepSpec:
     log_models: bool = True
     max_failures: int = 2
     max_concurrent: int | None = None
-    tracking_retry_seconds: float = 300.0
+    tracking_retry_seconds: float = RETRY_SECONDS
     command: str = ""
     extra: dict[str, Any] = field(default_factory=dict)
     kind: str = "sweep"  # or "ablation": space_file is an ablation plan, one trial per variant
@@ -393,8 +394,7 @@ def init_ray(address: str | None) -> None:
         try:
             ray.init(address=address, **kwargs)
         except Exception as err:  # noqa: BLE001 - auth, version and connection failures alike
-            words = " ".join(str(err).split())[:300] or type(err).__name__
-            raise ConfigError(f"address: cannot join the Ray cluster at {address}: {words}") from None
+            raise ConfigError(f"address: cannot join the Ray cluster at {address}: {one_line(err)}") from None
     else:
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1", **kwargs)
 
@@ -514,8 +514,7 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
         try:
             tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
         except Exception as err:  # noqa: BLE001 - a missing or corrupt experiment state
-            words = " ".join(str(err).split())[:200] or type(err).__name__
-            raise ConfigError(f"--resume: Tune's state in {path} cannot be restored ({words})") from None
+            raise ConfigError(f"--resume: Tune's state in {path} cannot be restored ({one_line(err, 200)})") from None
         check_checkpoints(tuner)
         return tuner
     max_concurrent = spec.max_concurrent or max(1, int(ray.cluster_resources().get("CPU", 1)))
@@ -549,8 +548,7 @@ def check_checkpoints(tuner) -> None:
     try:
         results = list(tuner.get_results())
     except Exception as err:  # noqa: BLE001 - Tune could not read its own experiment state
-        words = " ".join(str(err).split())[:200] or type(err).__name__
-        raise ConfigError(f"--resume: Tune's trial states cannot be restored ({words})") from None
+        raise ConfigError(f"--resume: Tune's trial states cannot be restored ({one_line(err, 200)})") from None
     for res in results:
         if (res.metrics or {}).get("complete") or res.checkpoint is None:
             continue
@@ -564,6 +562,7 @@ def check_checkpoints(tuner) -> None:
 
 def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
     """One entry per trial, sorted by the objective (best first)."""
+    ids = trial_ids_by_path(result_grid)
     entries = []
     for res in result_grid:
         m = res.metrics or {}
@@ -571,7 +570,7 @@ def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
         params = {n: _plain(res.config.get(n)) for n in names}
         entries.append(
             {
-                "trial_id": m.get("trial_id") or _trial_id(res),
+                "trial_id": m.get("trial_id") or _trial_id(res, ids),
                 "params": params,
                 "status": "ERROR" if res.error else ("TERMINATED" if m.get("complete") else "INCOMPLETE"),
                 "objective": m.get("objective"),
@@ -593,20 +592,17 @@ def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
     return entries
 
 
-def _trial_id(res) -> str | None:
+def _trial_id(res, ids: dict[str, str]) -> str | None:
     """Tune's id of the trial behind a result that reported nothing (it failed first)."""
     path = getattr(res, "path", None) or ""
-    return _TRIAL_IDS.get(path) or (Path(path).name if path else None)
+    return ids.get(path) or (Path(path).name if path else None)
 
 
-_TRIAL_IDS: dict[str, str] = {}  # trial path -> trial id, from the last result grid
-
-
-def _remember_trial_ids(grid) -> set[str]:
-    """All trial ids of a result grid (from Tune's trials, which results without metrics lack)."""
+def trial_ids_by_path(grid) -> dict[str, str]:
+    """Trial path -> trial id for every trial of a result grid (from Tune's trials: a result
+    that reported no metrics does not carry its id)."""
     trials = getattr(getattr(grid, "_experiment_analysis", None), "trials", None) or []
-    _TRIAL_IDS.update({str(t.path): t.trial_id for t in trials})
-    return {t.trial_id for t in trials}
+    return {str(t.path): t.trial_id for t in trials}
 
 
 def _plain(v):
@@ -646,13 +642,12 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             _reconcile(client, spec, "KILLED" if status == "KILLED" else "FAILED")
             client.set_terminated(spec.sweep_run_id, status)
     wall = time.perf_counter() - started
-    known = _remember_trial_ids(grid)
     entries = sweep_table(grid, names)
     for entry in entries:  # an errored trial's runs are FAILED, whatever its last attempt managed
         if entry["status"] == "ERROR" and entry["trial_id"]:
             _reconcile(client, spec, "FAILED", trial_id=entry["trial_id"])
     _reconcile(client, spec, "KILLED")
-    _drop_superseded(client, spec, known | {e["trial_id"] for e in entries}, entries)
+    _drop_superseded(client, spec, set(trial_ids_by_path(grid).values()) | {e["trial_id"] for e in entries}, entries)
     described = spec.plan().variants if spec.kind == "ablation" else spec.space().describe()
     summary = {"sweep": spec.name, "kind": spec.kind, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
                "space": described, "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,

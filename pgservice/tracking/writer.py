@@ -32,16 +32,12 @@ import traceback
 import uuid
 from typing import Any
 
+from pgservice.engine.config import one_line
+
 METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 PARENT_TAG = "mlflow.parentRunId"
 TOKEN_TAG = "pgservice.create_token"
 RETRY_SECONDS = 300.0
-# MLflow error codes that no retry will fix.
-PERMANENT_CODES = frozenset({
-    "INVALID_PARAMETER_VALUE", "RESOURCE_DOES_NOT_EXIST", "RESOURCE_ALREADY_EXISTS", "INVALID_STATE",
-    "BAD_REQUEST", "PERMISSION_DENIED", "UNAUTHENTICATED", "ENDPOINT_NOT_FOUND", "NOT_IMPLEMENTED",
-    "INVALID_REQUEST", "MALFORMED_REQUEST",
-})
 
 
 def default_retry_seconds() -> float:
@@ -70,8 +66,8 @@ class TrackingWriter:
         self.failed = False  # a write failed for good: this writer writes nothing more
         self.info: dict[str, dict[str, str]] = {}  # per key: the pgservice./model_uri. tags adopt read
         self.latest: dict[str, dict[str, int]] = {}  # per adopted key: metric -> latest step logged
-        # Writes that went through only after retrying, and the seconds spent waiting for them.
-        self.stats: dict[str, float] = {"retried_writes": 0, "outage_seconds": 0.0}
+        # Seconds writes spent waiting for the tracking server before they went through.
+        self.stats: dict[str, float] = {"outage_seconds": 0.0}
 
     @property
     def usable(self) -> bool:
@@ -181,7 +177,7 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
             outbox.put(("stopped", None, dict(handler.runs), list(handler.errors)))
             return
         if kind == "barrier":
-            stats = {"retried_writes": handler.retried_ops, "outage_seconds": handler.outage_seconds}
+            stats = {"outage_seconds": handler.outage_seconds}
             outbox.put(("barrier", (op[1], dict(handler.info), dict(handler.latest), stats), dict(handler.runs),
                         list(handler.errors)))
             continue
@@ -199,18 +195,13 @@ def transient(err: BaseException) -> bool:
     from mlflow.exceptions import MlflowException
 
     if isinstance(err, MlflowException):
-        return err.error_code in TRANSIENT_CODES and err.error_code not in PERMANENT_CODES
+        return err.error_code in TRANSIENT_CODES
     import requests
     import sqlalchemy.exc
 
     # Not every OSError: a local PermissionError or a missing directory will not heal.
     return isinstance(err, (ConnectionError, TimeoutError, requests.ConnectionError, requests.Timeout,
                             sqlalchemy.exc.OperationalError))
-
-
-def _first_line(err: BaseException) -> str:
-    text = " ".join(str(err).split())
-    return (text[:300] if text else type(err).__name__)
 
 
 class _Handler:
@@ -229,8 +220,7 @@ class _Handler:
         self.experiments: dict[str, str] = {}
         self.errors: list[str] = []
         self.retrying = False  # the current op was tried before (create looks for its token)
-        self.retried_ops = 0  # ops that succeeded after at least one transient failure
-        self.outage_seconds = 0.0  # time those ops spent failing before they went through
+        self.outage_seconds = 0.0  # time writes spent failing before they went through
         # One window per outage: it starts at the first failure and ends at the next success,
         # whichever op that is, so a server that flaps cannot stretch a commit without bound.
         self.outage_since: float | None = None
@@ -260,16 +250,16 @@ class _Handler:
                 self.log.debug(traceback.format_exc())
                 now = time.monotonic()
                 if not transient(err):
-                    self.errors.append(f"tracking: {kind} failed: {type(err).__name__}: {_first_line(err)}")
+                    self.errors.append(f"tracking: {kind} failed: {type(err).__name__}: {one_line(err)}")
                     return
                 if self.outage_since is None:
                     self.outage_since = now
-                    print(f"pgservice tracking: {self.uri} failed ({_first_line(err)[:120]}); retrying for up to "
+                    print(f"pgservice tracking: {self.uri} failed ({one_line(err)[:120]}); retrying for up to "
                           f"{self.retry_seconds:.0f} s, later writes wait in order", file=sys.stderr, flush=True)
                 if now - self.outage_since >= self.retry_seconds:
                     self.errors.append(
                         f"tracking: {kind} failed: the tracking server at {self.uri} did not take writes for "
-                        f"{self.retry_seconds:.0f} s ({type(err).__name__}: {_first_line(err)})")
+                        f"{self.retry_seconds:.0f} s ({type(err).__name__}: {one_line(err)})")
                     return
                 time.sleep(min(delay, max(0.0, self.outage_since + self.retry_seconds - now)))
                 delay = min(delay * 2, 5.0)
@@ -278,7 +268,6 @@ class _Handler:
             if self.outage_since is not None:
                 waited = time.monotonic() - self.outage_since
                 self.outage_since = None
-                self.retried_ops += 1
                 self.outage_seconds += waited
                 print(f"pgservice tracking: {self.uri} took writes again after {waited:.1f} s", file=sys.stderr,
                       flush=True)

@@ -24,7 +24,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.conftest import CLI_DEFAULT_VARS, run_cli
+from tests.conftest import cli_env, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -158,10 +158,6 @@ def snapshot(home: Path) -> str:
     return digest.hexdigest()
 
 
-def _cli_env(home: Path) -> dict:
-    return {**{k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}, "PGSERVICE_HOME": str(home)}
-
-
 @pytest.fixture(scope="module")
 def home(tmp_path_factory):
     home = tmp_path_factory.mktemp("populated")
@@ -172,7 +168,7 @@ def home(tmp_path_factory):
     driver = subprocess.Popen(
         [sys.executable, "-m", "pgservice", "tune", "--algo", "reinforce", "--space", "slow.yaml", "--num-samples",
          "2", "--repetitions", "1", "--name", "interrupted", "--no-progress", "--checkpoint-seconds", "1",
-         "--no-log-models"], cwd=home, env=_cli_env(home), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+         "--no-log-models"], cwd=home, env=cli_env(home), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
         start_new_session=True)
     deadline = time.time() + 240
     while time.time() < deadline and len(list((home / "tune_results" / "interrupted").glob("*/checkpoint_*"))) < 4:

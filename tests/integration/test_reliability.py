@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.conftest import CLI_DEFAULT_VARS, run_cli
+from tests.conftest import cli_env, run_cli
 from tests.integration.test_tune import FAST_SPACE, client_for, runs_by_kind, write_space
 from tests.servers import MlflowServer
 
@@ -37,7 +37,7 @@ def _sweep(tmp_path: Path, server: MlflowServer, name: str, extra: list[str]) ->
     args = ["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "2", "--repetitions", "2",
             "--name", name, "--experiment", name, "--tracking-uri", server.uri, "--no-progress",
             "--checkpoint-seconds", "1", "--no-log-models", "--output", f"{name}.json", *extra]
-    env = {**{k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}, "PGSERVICE_HOME": str(tmp_path)}
+    env = cli_env(tmp_path)
     return subprocess.Popen([sys.executable, "-m", "pgservice", *args], cwd=tmp_path, env=env,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
@@ -78,60 +78,50 @@ def _check_complete(client, out: dict) -> list:
     return runs, histories
 
 
-def test_mlflow_server_killed_mid_sweep_and_back_within_the_window(tmp_path):
-    """Writes wait in order while the server is down and go through when it is back:
-    nothing lost, nothing twice, no trial failed."""
+def _sweep_through_outage(tmp_path: Path, name: str, extra: list[str], down_seconds: float) -> list:
+    """A sweep on a real MLflow server that is SIGKILLed once its trials train and
+    checkpoint, and restarted on the same port after down_seconds; checks the end state
+    (_check_complete) and returns the sweep's trial runs."""
     from mlflow import MlflowClient
 
     backend = f"sqlite:///{tmp_path / 'server.db'}"
     server = MlflowServer(backend, tmp_path / "artifacts", tmp_path / "server.log").start()
     try:
-        driver = _sweep(tmp_path, server, "outage", ["--tracking-retry-seconds", "120"])
-        _wait_for_training(backend, tmp_path, "outage", driver)
+        driver = _sweep(tmp_path, server, name, extra)
+        _wait_for_training(backend, tmp_path, name, driver)
         server.kill()
-        time.sleep(12)
+        time.sleep(down_seconds)
         assert driver.poll() is None, "the sweep must wait for the server, not end"
         server.start()
         stdout, stderr = driver.communicate(timeout=600)
         assert driver.returncode == 0, stderr[-4000:]
-        client = MlflowClient(server.uri)
-        out = json.loads((tmp_path / "outage.json").read_text())
-        runs, _ = _check_complete(client, out)
-        trials = [r for r in runs if r.data.tags["pgservice.kind"] == "trial"]
-        # The trials' writes waited out the outage (measured by the writer, logged per trial).
-        waited = [r.data.metrics.get("tracking_outage_seconds", 0.0) for r in trials]
-        assert max(waited) >= 10, waited
-        assert not any("pgservice.restored" in r.data.tags for r in trials), "no trial should have failed"
+        out = json.loads((tmp_path / f"{name}.json").read_text())
+        runs, _ = _check_complete(MlflowClient(server.uri), out)
+        return [r for r in runs if r.data.tags["pgservice.kind"] == "trial"]
     finally:
         server.stop()
+
+
+def test_mlflow_server_killed_mid_sweep_and_back_within_the_window(tmp_path):
+    """Writes wait in order while the server is down and go through when it is back:
+    nothing lost, nothing twice, no trial failed."""
+    trials = _sweep_through_outage(tmp_path, "outage", ["--tracking-retry-seconds", "120"], down_seconds=12)
+    # The trials' writes waited out the outage (measured by the writer, logged per trial).
+    waited = [r.data.metrics.get("tracking_outage_seconds", 0.0) for r in trials]
+    assert max(waited) >= 10, waited
+    assert not any("pgservice.restored" in r.data.tags for r in trials), "no trial should have failed"
 
 
 def test_mlflow_server_down_longer_than_the_window_fails_the_trial_which_is_retried(tmp_path):
     """Past --tracking-retry-seconds the trial fails with a reason naming the server, Tune
     retries it from its checkpoint once the server is back, and it ends in the same runs
     with every episode exactly once."""
-    from mlflow import MlflowClient
-
-    backend = f"sqlite:///{tmp_path / 'server.db'}"
-    server = MlflowServer(backend, tmp_path / "artifacts", tmp_path / "server.log").start()
-    try:
-        driver = _sweep(tmp_path, server, "long", ["--tracking-retry-seconds", "2", "--max-failures", "20",
-                                                   "--max-concurrent", "1"])
-        _wait_for_training(backend, tmp_path, "long", driver)
-        server.kill()
-        time.sleep(15)
-        server.start()
-        stdout, stderr = driver.communicate(timeout=600)
-        assert driver.returncode == 0, stderr[-4000:]
-        client = MlflowClient(server.uri)
-        out = json.loads((tmp_path / "long.json").read_text())
-        runs, _ = _check_complete(client, out)
-        trials = [r for r in runs if r.data.tags["pgservice.kind"] == "trial"]
-        assert any(int(r.data.tags.get("pgservice.restored", 0)) >= 1 for r in trials), "no trial was retried"
-        errors = [p.read_text() for p in (tmp_path / "tune_results" / "long").rglob("error.txt")]
-        assert any("did not take writes for 2 s" in e for e in errors), errors
-    finally:
-        server.stop()
+    trials = _sweep_through_outage(
+        tmp_path, "long", ["--tracking-retry-seconds", "2", "--max-failures", "20", "--max-concurrent", "1"],
+        down_seconds=15)
+    assert any(int(r.data.tags.get("pgservice.restored", 0)) >= 1 for r in trials), "no trial was retried"
+    errors = [p.read_text() for p in (tmp_path / "tune_results" / "long").rglob("error.txt")]
+    assert any("did not take writes for 2 s" in e for e in errors), errors
 
 
 def test_nan_in_one_repetition_fails_only_that_one(tmp_path):
@@ -164,7 +154,7 @@ def test_killed_driver_resumes_with_the_searchers_state(tmp_path):
             "--checkpoint-seconds", "1"]
     ref = run_cli([*base, "--name", "ref", "--experiment", "ref", "--output", "ref.json"], tmp_path, timeout=900)
     assert ref.returncode == 0, ref.stderr[-3000:]
-    env = {**{k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}, "PGSERVICE_HOME": str(tmp_path)}
+    env = cli_env(tmp_path)
     driver = subprocess.Popen([sys.executable, "-m", "pgservice", *base, "--name", "cut", "--experiment", "cut"],
                               cwd=tmp_path, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                               start_new_session=True)

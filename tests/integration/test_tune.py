@@ -141,9 +141,9 @@ def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
     space = write_space(tmp_path / "space.yaml", fixed={**FAST_SPACE["fixed"], "budget": 1500})
     args = ["tune", "--algo", "reinforce", "--space", str(space), "--num-samples", "4", "--repetitions", "2",
             "--name", "r1", "--no-progress", "--checkpoint-seconds", "1", "--max-concurrent", "2", "--no-log-models"]
-    from tests.conftest import CLI_DEFAULT_VARS
+    from tests.conftest import cli_env
 
-    env = {**{k: v for k, v in os.environ.items() if k not in CLI_DEFAULT_VARS}, "PGSERVICE_HOME": str(tmp_path)}
+    env = cli_env(tmp_path)
     driver = subprocess.Popen([sys.executable, "-m", "pgservice", *args], cwd=tmp_path, env=env,
                               stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
     client = client_for(tmp_path)
