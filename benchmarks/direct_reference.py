@@ -73,5 +73,11 @@ def run_direct(
 
 
 if __name__ == "__main__":
-    out = run_direct(200)
-    print(out, out["steps"] / out["seconds"])
+    import argparse
+    import json
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--trajectories", type=int, default=200)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(json.dumps(run_direct(args.trajectories)))

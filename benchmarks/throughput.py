@@ -1,6 +1,6 @@
 """Engine throughput against the report's loop written directly, in one run.
 
-    python benchmarks/throughput.py [--direct-trajectories 300] [--budget 10000] [--repetitions 20]
+    python benchmarks/throughput.py [--direct-trajectories 1000] [--budget 10000] [--repetitions 20] [--breakdown]
 
 Prints a table and a JSON line with direct_train_steps_per_s, engine_train_steps_per_s,
 train_ratio and validation_1000_seconds. Both sides train REINFORCE with the report's
@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import platform
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -22,8 +23,6 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from direct_reference import run_direct  # noqa: E402
 
 from pgservice.engine.config import build_config  # noqa: E402
 from pgservice.engine.envs import VectorEnvPool  # noqa: E402
@@ -70,24 +69,83 @@ def time_validation(actor: torch.nn.Module, episodes: int = 1000, repeats: int =
     return best
 
 
+def run_direct_process(trajectories: int) -> dict[str, float]:
+    script = Path(__file__).resolve().parent / "direct_reference.py"
+    out = subprocess.run(
+        [sys.executable, str(script), "--trajectories", str(trajectories)],
+        check=True, capture_output=True, text=True,
+    )
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _breakdown(trainer: Trainer) -> dict[str, float]:
+    """Wrap the trainer's rollouts, updates and training env steps with timers (--breakdown)."""
+    import pgservice.engine.trainer as trainer_module
+
+    parts = {"rollout_seconds": 0.0, "update_seconds": 0.0, "env_step_seconds": 0.0, "env_calls": 0.0}
+    clock = time.perf_counter
+    real_play, real_update, real_get = trainer_module.play, trainer._update, trainer.pool.get
+    training = [False]
+
+    def play(*a, **k):
+        training[0] = k.get("sigma") is not None
+        t = clock()
+        out = real_play(*a, **k)
+        if training[0]:
+            parts["rollout_seconds"] += clock() - t
+        return out
+
+    def update(roll):
+        t = clock()
+        out = real_update(roll)
+        parts["update_seconds"] += clock() - t
+        return out
+
+    def get(num_envs):
+        env = real_get(num_envs)
+        if not getattr(env, "_timed", False):
+            step = env.step
+
+            def timed_step(actions):
+                t = clock()
+                out = step(actions)
+                if training[0]:
+                    parts["env_step_seconds"] += clock() - t
+                    parts["env_calls"] += 1
+                return out
+
+            env.step, env._timed = timed_step, True
+        return env
+
+    trainer_module.play, trainer._update, trainer.pool.get = play, update, get
+    return parts
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--direct-trajectories", type=int, default=1000)
     ap.add_argument("--budget", type=int, default=10_000)
     ap.add_argument("--repetitions", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
+    ap.add_argument("--breakdown", action="store_true", help="time rollouts, env steps and updates (adds timers)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
-    direct = run_direct(args.direct_trajectories)
-    direct_rate = direct["steps"] / direct["seconds"]
+    # The direct loop's rate moves by +-10 % between runs on this VM: it is measured before
+    # and after the engine and the ratio taken against the mean of the two. Each runs in a
+    # fresh process, so the engine's process settings (memory.py) do not reach it.
+    direct = [run_direct_process(args.direct_trajectories)]
 
     config = build_config({"algo": "reinforce", "repetitions": args.repetitions, "budget": args.budget})
     keep = _Keep()
     trainer = Trainer(config, keep)
+    parts = _breakdown(trainer) if args.breakdown else None
     started = time.perf_counter()
     results = trainer.run()
     wall = time.perf_counter() - started
+    direct.append(run_direct_process(args.direct_trajectories))
+    direct_rates = [d["steps"] / d["seconds"] for d in direct]
+    direct_rate = sum(direct_rates) / len(direct_rates)
     train_seconds = trainer.elapsed - trainer.validation_seconds
     engine_rate = trainer.train_steps / train_seconds
     solved = [e for e in keep.finished if e.result.status == "solved"]
@@ -96,11 +154,12 @@ def main() -> None:
 
     out = {
         "direct_train_steps_per_s": round(direct_rate, 1),
+        "direct_runs_steps_per_s": [round(x, 1) for x in direct_rates],
         "engine_train_steps_per_s": round(engine_rate, 1),
         "train_ratio": round(engine_rate / direct_rate, 2),
         "validation_1000_seconds": round(validation_seconds, 4),
         "validation_policy_solved": probe.result.status == "solved",
-        "direct_steps": direct["steps"],
+        "direct_steps": direct[0]["steps"],
         "engine_train_steps": trainer.train_steps,
         "engine_validation_steps": trainer.validation_steps,
         "engine_wall_seconds": round(wall, 2),
@@ -118,6 +177,18 @@ def main() -> None:
         ("engine wall, s", f"{wall:.1f}"),
         ("solved", f"{out['solved']}/{args.repetitions}"),
     ]
+    if parts is not None:
+        out["breakdown"] = {k: round(v, 3) for k, v in parts.items()}
+        out["breakdown"]["env_step_us_per_call"] = round(parts["env_step_seconds"] / parts["env_calls"] * 1e6, 1)
+        out["breakdown"]["rollout_us_per_call"] = round(parts["rollout_seconds"] / parts["env_calls"] * 1e6, 1)
+        out["breakdown"]["live_envs_per_call"] = round(trainer.train_steps / parts["env_calls"], 1)
+        rows += [
+            ("training rollouts, s", f"{parts['rollout_seconds']:.1f}"),
+            ("  of which env.step, s", f"{parts['env_step_seconds']:.1f}"),
+            ("updates, s", f"{parts['update_seconds']:.1f}"),
+            ("env calls (training)", f"{int(parts['env_calls']):,}"),
+            ("live envs per call", f"{out['breakdown']['live_envs_per_call']:.1f}"),
+        ]
     width = max(len(r[0]) for r in rows)
     for name, value in rows:
         print(f"{name:<{width}}  {value:>12}")

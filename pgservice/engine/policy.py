@@ -1,8 +1,8 @@
 """Batched networks with a leading repetition axis, and the report's exploration rule.
 
 A BatchedMLP holds R independent MLPs as tensors [R, in, out]; one Adam over them is R
-independent Adams (Adam is elementwise). Rollouts run the forward pass in numpy on views
-of the same memory, so an optimiser step is seen by the next rollout without copies.
+independent Adams (Adam is elementwise). Rollouts run the forward pass in numpy
+(NumpyPolicy, one per rollout) on views of the same memory.
 """
 
 from __future__ import annotations
@@ -38,69 +38,39 @@ class BatchedMLP:
         for w, b in zip(weights, biases):
             self.params += [w.requires_grad_(), b.requires_grad_()]
         self._np = [p.detach().numpy() for p in self.params]
-        self._buffers: dict = {}
-        self._folded_version: tuple | None = None
 
     @property
     def repetitions(self) -> int:
         return self.params[0].shape[0]
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x [R, B, in] -> [R, B, out] with autograd."""
-        n_layers = len(self.params) // 2
+    def forward(self, x: torch.Tensor, rows: torch.Tensor | None = None) -> torch.Tensor:
+        """x [R, B, in] -> [R, B, out] with autograd; with rows, the networks of those rows only."""
+        params = self.params if rows is None else [p[rows] for p in self.params]
+        n_layers = len(params) // 2
         for i in range(n_layers):
-            x = torch.baddbmm(self.params[2 * i + 1], x, self.params[2 * i])
+            x = torch.baddbmm(params[2 * i + 1], x, params[2 * i])
             if i < n_layers - 1:
                 x = torch.relu(x)
         return x
 
     def forward_numpy(self, x: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
-        """The same forward pass without autograd, in numpy: x [R', B, in] -> [R', B, out].
+        """The same forward pass without autograd, in numpy: x [R', B, in] -> [R', B, out]."""
+        return self.numpy_policy(rows).logits(x)
 
-        The rollout calls this every step, so it is built for small batches: the first
-        layer's bias is folded into its weights (x gets a column of ones; refreshed when an
-        optimiser step changed the parameters) and output buffers are reused per input
-        shape. The returned array is valid until the next call with the same shape.
-        """
-        version = tuple(p._version for p in self.params)
-        if version != self._folded_version:
-            w1, b1 = self._np[0], self._np[1]
-            self._folded = np.concatenate([w1, b1], axis=1)  # [R, in+1, hidden]
-            self._folded_version = version
-        key = (x.shape, rows.start, rows.stop)
-        bufs = self._buffers.get(key)
-        if bufs is None:
-            r, b, d = x.shape
-            xa = np.ones((r, b, d + 1), dtype=np.float32)
-            outs = [np.empty((r, b, self._np[2 * i].shape[-1]), dtype=np.float32) for i in range(len(self._np) // 2)]
-            bufs = self._buffers[key] = (xa, outs)
-        xa, outs = bufs
-        xa[..., :-1] = x
-        n_layers = len(self._np) // 2
-        out = outs[0]
-        np.matmul(xa, self._folded[rows], out=out)
-        for i in range(1, n_layers):
-            np.maximum(out, 0.0, out=out)
-            nxt = outs[i]
-            np.matmul(out, self._np[2 * i][rows], out=nxt)
-            nxt += self._np[2 * i + 1][rows]
-            out = nxt
-        return out
+    def numpy_policy(self, rows: slice = slice(None)) -> NumpyPolicy:
+        """The networks of `rows` as of this moment, for one rollout (numpy, no autograd)."""
+        return NumpyPolicy([p.detach().numpy()[rows] for p in self.params])
 
     def keep(self, rows: Sequence[int]) -> None:
         """Drop every repetition not in rows (finished repetitions stop costing compute)."""
         index = torch.as_tensor(list(rows), dtype=torch.long)
         self.params = [p.detach()[index].clone().requires_grad_() for p in self.params]
         self._np = [p.detach().numpy() for p in self.params]
-        self._buffers = {}
-        self._folded_version = None
 
     def replace(self, tensors: Sequence[torch.Tensor]) -> None:
         """Take these tensors (e.g. from a checkpoint) as the parameters, batch size included."""
         self.params = [t.detach().clone().requires_grad_() for t in tensors]
         self._np = [p.detach().numpy() for p in self.params]
-        self._buffers = {}
-        self._folded_version = None
 
     def finite(self) -> np.ndarray:
         """[R] bool: every parameter of the repetition is finite."""
@@ -116,6 +86,62 @@ class BatchedMLP:
     def state_dict(self) -> list[torch.Tensor]:
         return [p.detach().clone() for p in self.params]
 
+
+class NumpyPolicy:
+    """A BatchedMLP's forward pass in numpy for a rollout, built for batches of a few hundred.
+
+    The rollout calls it once per vector-env step, so the per-call cost is what matters:
+    output buffers are reused per input shape (a returned array is valid until the next
+    call) and, for two outputs, gap() folds the last layer into one column, w1 - w0, since
+    the two-action rule needs only l1 - l0. The weights are those of construction time
+    (the gap column is a copy): build one per rollout.
+    """
+
+    def __init__(self, tensors: Sequence[np.ndarray]) -> None:
+        self.weights = list(tensors[0::2])  # [R, in, out]
+        self.biases = list(tensors[1::2])  # [R, 1, out]
+        # The first layer with its bias as one more input row, for inputs that carry a
+        # column of ones (the rollout's observation buffer): one matmul instead of two ops.
+        self.folded = np.concatenate([self.weights[0], self.biases[0]], axis=1)  # [R, in+1, h]
+        self.two_actions = self.weights[-1].shape[-1] == 2
+        if self.two_actions:
+            w, b = self.weights[-1], self.biases[-1]
+            self.gap_weight = np.ascontiguousarray(w[..., 1:] - w[..., :1])  # [R, hidden, 1]
+            self.gap_bias = b[..., 1:] - b[..., :1]  # [R, 1, 1]
+        self._buffers: dict[tuple, list[np.ndarray]] = {}
+
+    def _hidden(self, x: np.ndarray, last: int) -> tuple[np.ndarray, list[np.ndarray]]:
+        bufs = self._buffers.get(x.shape)
+        if bufs is None:
+            r, b, _ = x.shape
+            sizes = [w.shape[-1] for w in self.weights[:-1]] + [last, self.weights[-1].shape[-1]]
+            bufs = self._buffers[x.shape] = [np.empty((r, b, k), dtype=np.float32) for k in sizes]
+        h = x
+        for i, (w, bias, out) in enumerate(zip(self.weights[:-1], self.biases[:-1], bufs)):
+            if i == 0 and h.shape[-1] == w.shape[-2] + 1:
+                np.matmul(h, self.folded, out=out)
+            else:
+                np.matmul(h, w, out=out)
+                out += bias
+            np.maximum(out, 0.0, out=out)
+            h = out
+        return h, bufs
+
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        """x [R, B, in] -> logits [R, B, out]."""
+        h, bufs = self._hidden(x, 1)
+        out = bufs[-1]
+        np.matmul(h, self.weights[-1], out=out)
+        out += self.biases[-1]
+        return out
+
+    def gap(self, x: np.ndarray) -> np.ndarray:
+        """x [R, B, in] or, with a column of ones appended, [R, B, in+1] -> l1 - l0 [R, B]."""
+        h, bufs = self._hidden(x, 1)
+        out = bufs[-2]
+        np.matmul(h, self.gap_weight, out=out)
+        out += self.gap_bias
+        return out[..., 0]
 
 
 class ExportedMLP(nn.Sequential):

@@ -133,24 +133,37 @@ def protocol_of(config: TrainConfig) -> Protocol:
     )
 
 
+UPDATE_CHUNK_ROWS = 8192  # rows (repetitions x steps) per forward/backward pass of an update
+
+
 class _Packing:
     """Each repetition's valid steps laid end to end: [R, f, T, ...] -> [R, S, ...]."""
 
     def __init__(self, mask: np.ndarray) -> None:
-        r = mask.shape[0]
+        r, f, _ = mask.shape
         self.index = np.nonzero(mask)  # (rep, trajectory, t), sorted by rep then trajectory then t
         counts = mask.reshape(r, -1).sum(1)
+        self.counts = counts
         self.size = int(counts.max())
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
         position = np.arange(self.index[0].size) - np.repeat(starts, counts)
         self.packed_index = (self.index[0], position)
+        self._episode = self.index[0] * f + self.index[1]
+        self._dst = None if (counts == self.size).all() else self.index[0] * self.size + position
         self.valid = np.zeros((r, self.size), dtype=np.float32)
         self.valid[self.packed_index] = 1.0
 
     def gather(self, x: np.ndarray) -> np.ndarray:
-        out = np.zeros((x.shape[0], self.size, *x.shape[3:]), dtype=x.dtype)
-        out[self.packed_index] = x[self.index]
-        return out
+        """x [R, f, T', ...] with T' >= T (the final observation may ride along) -> [R, S, ...]."""
+        r, _, horizon = x.shape[:3]
+        tail = x.shape[3:]
+        flat = np.ascontiguousarray(x).reshape(-1, *tail)
+        taken = np.take(flat, self._episode * horizon + self.index[2], axis=0)
+        if self._dst is None:  # every repetition has S steps: nothing to pad
+            return taken.reshape(r, self.size, *tail)
+        out = np.zeros((r * self.size, *tail), dtype=x.dtype)
+        out[self._dst] = taken
+        return out.reshape(r, self.size, *tail)
 
 
 class Trainer:
@@ -215,7 +228,11 @@ class Trainer:
         rows = list(self.active)
         env = self.pool.get(len(rows) * n_eps)
         sigma = np.full(len(rows), self.sigma)
-        roll = play(env, self.actor.forward_numpy, len(rows), n_eps, self.rng, sigma=sigma)
+        policy = self.actor.numpy_policy()
+        roll = play(
+            env, policy.logits, len(rows), n_eps, self.rng, sigma=sigma,
+            gap_fn=policy.gap if policy.two_actions else None,
+        )
         self.train_steps += roll.steps
         a_loss, c_loss = self._update(roll)
         self.sigma *= self.config.anneal  # sigma <- eps * sigma after every update (§2.1)
@@ -260,21 +277,25 @@ class Trainer:
 
         The networks only see the steps that belong to an episode: each repetition's f
         trajectories are packed end to end into [R, S, d] (S = the longest total length),
-        which halves the work against the padded [R, f, T] record on CartPole.
+        which halves the work against the padded [R, f, T] record on CartPole. Each loss is
+        a sum over steps, so its gradient is accumulated over chunks of about
+        UPDATE_CHUNK_ROWS rows (repetitions x steps): a chunk's activations stay in cache,
+        which makes an update about 40% faster than one pass over [R, S, 64], and a chunk
+        leaves out the repetitions whose steps have all been seen, so the padding of the
+        shorter ones costs little (RESULTS.md).
         """
         cfg = self.config
         r, f, horizon = roll.actions.shape
         pack = _Packing(roll.mask)
-        obs = pack.gather(roll.obs[:, :, :horizon])  # [R, S, d]
+        obs = torch.from_numpy(pack.gather(roll.obs))  # [R, S, d]
         valid = torch.from_numpy(pack.valid)
-        values_t = values_full = None
+        values_full = None
         if self.critic is not None:
-            # V at every visited state, and at each trajectory's final observation s_L.
+            # V at every visited state, and at each trajectory's final observation s_L; the
+            # loss below recomputes V(s_t) chunk by chunk with autograd.
             final = roll.obs[np.arange(r)[:, None], np.arange(f)[None, :], roll.lengths]  # [R, f, d]
-            x = torch.from_numpy(np.concatenate([obs, final], axis=1))
-            v = self.critic.forward(x)[..., 0]  # [R, S + f]
-            values_t = v[:, : pack.size]
-            v_np = v.detach().numpy()
+            with torch.no_grad():
+                v_np = self.critic.forward(torch.cat([obs, torch.from_numpy(final)], dim=1))[..., 0].numpy()
             values_full = np.zeros((r, f, horizon + 1), dtype=np.float64)
             values_full[pack.index] = v_np[pack.packed_index]
             values_full[np.arange(r)[:, None], np.arange(f)[None, :], roll.lengths] = v_np[:, pack.size :]
@@ -288,25 +309,38 @@ class Trainer:
             cfg.depth,
             bootstrap_truncation=cfg.truncation == "bootstrap",
         )
-        logits = self.actor.forward(torch.from_numpy(obs))
-        logp = log_probs(logits, torch.from_numpy(pack.gather(roll.actions)))
+        actions = torch.from_numpy(pack.gather(roll.actions))
         w = torch.from_numpy(pack.gather(weights.astype(np.float32)))
-        loss_a = actor_loss(logp, w, valid, trajectories=f)
-        total = loss_a.sum()
-        loss_c = None
-        if values_t is not None and targets is not None:
-            target_p = torch.from_numpy(pack.gather(targets.astype(np.float32)))
-            loss_c = critic_loss(values_t, target_p, valid, trajectories=f)
-            total = total + loss_c.sum()
+        target_p = None if targets is None else torch.from_numpy(pack.gather(targets.astype(np.float32)))
         self.actor_opt.zero_grad(set_to_none=True)
         if self.critic_opt is not None:
             self.critic_opt.zero_grad(set_to_none=True)
-        total.backward()
+        a = np.zeros(r, dtype=np.float64)
+        c = None if target_p is None else np.zeros(r, dtype=np.float64)
+        step = max(1, UPDATE_CHUNK_ROWS // r)
+        for lo in range(0, pack.size, step):
+            part = slice(lo, lo + step)
+            # Repetitions whose packed steps end before lo have nothing in this chunk.
+            live = np.nonzero(pack.counts > lo)[0]
+            rows = None if live.size == r else torch.from_numpy(live)
+
+            def take(t: torch.Tensor, rows=rows, part=part) -> torch.Tensor:
+                return t[:, part] if rows is None else t[rows, part]
+
+            x = take(obs)
+            logp = log_probs(self.actor.forward(x, rows), take(actions))
+            loss_a = actor_loss(logp, take(w), take(valid), trajectories=f)
+            total = loss_a.sum()
+            if c is not None:
+                v = self.critic.forward(x, rows)[..., 0]
+                loss_c = critic_loss(v, take(target_p), take(valid), trajectories=f)
+                total = total + loss_c.sum()
+                c[live] += loss_c.detach().numpy()
+            a[live] += loss_a.detach().numpy()
+            total.backward()
         self.actor_opt.step()
         if self.critic_opt is not None:
             self.critic_opt.step()
-        a = loss_a.detach().numpy().astype(np.float64)
-        c = None if loss_c is None else loss_c.detach().numpy().astype(np.float64)
         return a, c
 
     def _validate(self, index: int, row: int) -> Decision:
@@ -316,15 +350,16 @@ class Trainer:
         started = time.perf_counter()
         env = self.pool.get(cfg.validation_episodes)
         rng = np.random.default_rng([self.seeds[index], life.attempts + 1, 0xA11D])
-        rows = slice(row, row + 1)
+        policy = self.actor.numpy_policy(slice(row, row + 1))
         roll = play(
             env,
-            lambda o: self.actor.forward_numpy(o, rows),
+            policy.logits,
             1,
             cfg.validation_episodes,
             rng,
             greedy=cfg.validation_policy == "greedy",
             record=False,
+            gap_fn=policy.gap if policy.two_actions else None,
         )
         seconds = time.perf_counter() - started
         self.validation_seconds += seconds

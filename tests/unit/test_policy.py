@@ -1,10 +1,11 @@
 """Batched networks, the noise-then-sample exploration rule and the exported modules."""
 
 import numpy as np
+import pytest
 import torch
 
 from pgservice.engine.policy import BatchedMLP, explore_probabilities, sample_actions, softmax_numpy
-from pgservice.engine.rollout import _two_action_step
+from pgservice.engine.rollout import _TwoActionSampler, two_action_actions
 
 
 def test_numpy_forward_equals_torch_forward_and_exported_module():
@@ -62,8 +63,36 @@ def test_two_action_fast_path_matches_the_general_rule():
     logits = rng.standard_normal((3, 50_000, 2))
     noise = 0.1 * rng.standard_normal((3, 50_000, 2))
     u = rng.random((3, 50_000))
+    gap = logits[..., 1] - logits[..., 0]
     general = sample_actions(explore_probabilities(softmax_numpy(logits.copy()), 1.0, noise), u)
-    fast = _two_action_step(logits, noise, u)
+    fast = two_action_actions(gap, 1.0 + noise[..., 0], noise[..., 1], u)
     assert (general != fast).mean() < 1e-4
-    clean = _two_action_step(logits, None, u)
+    clean = two_action_actions(gap, None, None, u)
     assert (sample_actions(softmax_numpy(logits.copy()), u) != clean).mean() < 1e-4
+    # both weights clipped: the clean probabilities decide
+    dead = two_action_actions(np.array([0.0, 0.0]), np.array([-1.0, -1.0]), np.array([-1.0, -1.0]), np.array([0.2, 0.7]))
+    assert dead.tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("sigmas,explicit", [([0.03, 0.0449, 0.0671, 0.1], False), ([0.05, 0.2, 0.5, 2.0], True)])
+def test_rollout_sampler_takes_the_reference_rules_decisions(sigmas, explicit):
+    """The rollout's sampler (thresholds on the logit gap, or the explicit rule where both
+    weights can clip) against two_action_actions on the same draws, step by step."""
+    shape = (4, 2500)
+    sigma = np.array(sigmas).reshape(-1, 1, 1)
+    sampler = _TwoActionSampler(np.random.default_rng(7), shape, sigma)
+    ref_rng = np.random.default_rng(7)
+    noise = ref_rng.standard_normal((64, *shape, 2)) * sigma
+    u = ref_rng.random((64, *shape))
+    gaps = (np.random.default_rng(8).standard_normal((64, *shape)) * 3).astype(np.float32)
+    differ = 0
+    for i in range(64):
+        got = sampler(gaps[i]).astype(np.int64)
+        want = two_action_actions(gaps[i], 1.0 + noise[i, ..., 0], noise[i, ..., 1], u[i])
+        differ += int((got != want).sum())
+    assert (sampler.explicit is not None) is explicit
+    assert differ <= 2  # only where a draw sits within rounding of the threshold
+    # the clean policy (no noise): action 1 with probability p1
+    clean = _TwoActionSampler(np.random.default_rng(3), (1, 200_000), None)
+    gap = np.full((1, 200_000), 0.8, dtype=np.float32)
+    assert clean(gap).mean() == pytest.approx(1 / (1 + np.exp(-0.8)), abs=0.005)

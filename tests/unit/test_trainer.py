@@ -102,3 +102,36 @@ def test_sigma_anneals_once_per_update():
     rec = Recorder()
     Trainer(cfg, rec).run()
     np.testing.assert_allclose([e.sigma[0] for e in rec.updates[:3]], [0.05, 0.025, 0.0125])
+
+
+def _one_update(cfg, chunk_rows, monkeypatch):
+    import pgservice.engine.trainer as trainer_module
+
+    monkeypatch.setattr(trainer_module, "UPDATE_CHUNK_ROWS", chunk_rows)
+    trainer = Trainer(cfg)
+    policy = trainer.actor.numpy_policy()
+    from pgservice.engine.rollout import play
+
+    env = trainer.pool.get(cfg.repetitions * cfg.update_every)
+    roll = play(env, policy.logits, cfg.repetitions, cfg.update_every, np.random.default_rng(4),
+                sigma=np.full(cfg.repetitions, 0.1), gap_fn=policy.gap)
+    a, c = trainer._update(roll)
+    trainer.pool.close()
+    nets = [trainer.actor] + ([trainer.critic] if trainer.critic else [])
+    return roll, a, c, [p.detach().clone() for net in nets for p in net.params]
+
+
+def test_update_in_chunks_equals_one_pass(monkeypatch):
+    """Chunks of a few rows (repetitions leaving as their packed steps run out) give the
+    losses and the Adam step of a single pass over the whole [R, S] batch."""
+    for algo, extra in (("reinforce", {}), ("actor-critic", {"depth": 5})):
+        cfg = build_config({"algo": algo, "repetitions": 3, **extra})
+        roll, a1, c1, p1 = _one_update(cfg, 10**9, monkeypatch)
+        counts = roll.lengths.sum(1)
+        assert len(set(counts.tolist())) > 1, "the test needs repetitions of unequal length"
+        _, a2, c2, p2 = _one_update(cfg, 7, monkeypatch)  # 2 steps per repetition per chunk
+        np.testing.assert_allclose(a2, a1, rtol=1e-5)
+        if c1 is not None:
+            np.testing.assert_allclose(c2, c1, rtol=1e-5)
+        for x, y in zip(p1, p2):
+            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
