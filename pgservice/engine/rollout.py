@@ -94,7 +94,6 @@ class _TwoActionSampler:
 
     def __init__(self, rng: np.random.Generator, shape: tuple[int, int], sigma: np.ndarray | None) -> None:
         self.rng, self.shape, self.sigma = rng, shape, sigma  # sigma [R, 1, 1] or None
-        self.chosen = np.empty(shape, dtype=bool)
         self.i = DRAW_CHUNK
 
     def _draw(self) -> None:
@@ -117,15 +116,17 @@ class _TwoActionSampler:
         np.clip(total, 0.0, 1.0, out=total)
         self.threshold = _logit(total)
 
-    def __call__(self, gap: np.ndarray) -> np.ndarray:
+    def __call__(self, gap: np.ndarray, out: np.ndarray) -> None:
+        """Write the actions for the logit gaps [R, N] into out (integer, [R, N])."""
         if self.i == DRAW_CHUNK:
             self._draw()
         i = self.i
         self.i += 1
         if self.explicit is not None:
             one_plus_g0, g1, uniform = self.explicit
-            return two_action_actions(gap, one_plus_g0[i], g1[i], uniform[i])
-        return np.greater_equal(gap, self.threshold[i], out=self.chosen)
+            out[...] = two_action_actions(gap, one_plus_g0[i], g1[i], uniform[i])
+        else:
+            np.greater_equal(gap, self.threshold[i], out=out, casting="unsafe")
 
 
 class _GeneralSampler:
@@ -214,8 +215,10 @@ def play(
         actions = act_buf[slot]
         if two:
             gap = gap_fn(x)
-            chosen = np.greater(gap, 0.0) if greedy else sampler(gap)
-            np.copyto(actions, chosen.reshape(n))
+            if greedy:
+                np.greater(gap, 0.0, out=actions.reshape(shape), casting="unsafe")
+            else:
+                sampler(gap, actions.reshape(shape))
         elif greedy:
             np.copyto(actions, logits_fn(x[..., :obs_dim]).argmax(-1).reshape(n))
         else:

@@ -86,13 +86,15 @@ def test_rollout_sampler_takes_the_reference_rules_decisions(sigmas, explicit):
     u = ref_rng.random((64, *shape))
     gaps = (np.random.default_rng(8).standard_normal((64, *shape)) * 3).astype(np.float32)
     differ = 0
+    got = np.empty(shape, dtype=np.int64)
     for i in range(64):
-        got = sampler(gaps[i]).astype(np.int64)
+        sampler(gaps[i], got)
         want = two_action_actions(gaps[i], 1.0 + noise[i, ..., 0], noise[i, ..., 1], u[i])
         differ += int((got != want).sum())
     assert (sampler.explicit is not None) is explicit
     assert differ <= 2  # only where a draw sits within rounding of the threshold
     # the clean policy (no noise): action 1 with probability p1
     clean = _TwoActionSampler(np.random.default_rng(3), (1, 200_000), None)
-    gap = np.full((1, 200_000), 0.8, dtype=np.float32)
-    assert clean(gap).mean() == pytest.approx(1 / (1 + np.exp(-0.8)), abs=0.005)
+    actions = np.empty((1, 200_000), dtype=np.int64)
+    clean(np.full((1, 200_000), 0.8, dtype=np.float32), actions)
+    assert actions.mean() == pytest.approx(1 / (1 + np.exp(-0.8)), abs=0.005)
