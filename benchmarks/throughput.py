@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pgservice.engine.config import build_config  # noqa: E402
 from pgservice.engine.envs import VectorEnvPool  # noqa: E402
+from pgservice.engine.policy import NumpyPolicy  # noqa: E402
 from pgservice.engine.rollout import play  # noqa: E402
 from pgservice.engine.trainer import Trainer  # noqa: E402
 
@@ -47,23 +48,17 @@ class _Keep:
 
 
 def time_validation(actor: torch.nn.Module, episodes: int = 1000, repeats: int = 3) -> float:
+    """A trained actor's 1000-episode validation, on the path the trainer's validation takes."""
     pool = VectorEnvPool("CartPole-v1")
     env = pool.get(episodes)
-    layers = [m for m in actor if isinstance(m, torch.nn.Linear)]
-    ws = [(lay.weight.detach().numpy().T[None].copy(), lay.bias.detach().numpy()[None, None].copy()) for lay in layers]
-
-    def logits(o: np.ndarray) -> np.ndarray:
-        x = o
-        for i, (w, b) in enumerate(ws):
-            x = np.matmul(x, w) + b
-            if i < len(ws) - 1:
-                np.maximum(x, 0.0, out=x)
-        return x
-
+    tensors = []
+    for layer in (m for m in actor if isinstance(m, torch.nn.Linear)):
+        tensors += [layer.weight.detach().numpy().T[None].copy(), layer.bias.detach().numpy()[None, None].copy()]
     best = float("inf")
     for k in range(repeats):
+        policy = NumpyPolicy(tensors)
         started = time.perf_counter()
-        play(env, logits, 1, episodes, np.random.default_rng(k), record=False)
+        play(env, policy.logits, 1, episodes, np.random.default_rng(k), record=False, gap_fn=policy.gap)
         best = min(best, time.perf_counter() - started)
     pool.close()
     return best

@@ -116,6 +116,8 @@ class NumpyPolicy:
             r, b, _ = x.shape
             sizes = [w.shape[-1] for w in self.weights[:-1]] + [last, self.weights[-1].shape[-1]]
             bufs = self._buffers[x.shape] = [np.empty((r, b, k), dtype=np.float32) for k in sizes]
+        if len(self.weights) == 1 and x.shape[-1] == self.weights[0].shape[-2] + 1:
+            x = x[..., :-1]  # no hidden layer: the output layer takes the plain input
         h = x
         for i, (w, bias, out) in enumerate(zip(self.weights[:-1], self.biases[:-1], bufs)):
             if i == 0 and h.shape[-1] == w.shape[-2] + 1:

@@ -20,6 +20,23 @@ def test_numpy_forward_equals_torch_forward_and_exported_module():
     np.testing.assert_allclose(probs, softmax_numpy(ref[1].copy()), rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.parametrize("hidden", [(64,), (16, 8), ()])
+def test_rollout_policy_gap_equals_the_torch_logit_difference(hidden):
+    """NumpyPolicy.gap, on plain inputs and on the rollout's inputs with a ones column
+    (first bias folded in), is l1 - l0 of the torch forward; logits() likewise."""
+    net = BatchedMLP((4, *hidden, 2), seeds=[3, 4, 5], stream=1)
+    x = np.random.default_rng(0).standard_normal((3, 7, 4)).astype(np.float32)
+    with torch.no_grad():
+        ref = net.forward(torch.from_numpy(x)).numpy()
+    ones = np.concatenate([x, np.ones((3, 7, 1), np.float32)], axis=2)
+    for rows in (slice(None), slice(1, 2)):
+        policy = net.numpy_policy(rows)
+        want = (ref[..., 1] - ref[..., 0])[rows]
+        np.testing.assert_allclose(policy.gap(x[rows]), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(policy.gap(ones[rows]), want, rtol=1e-5, atol=1e-5)
+        np.testing.assert_allclose(policy.logits(ones[rows]), ref[rows], rtol=1e-5, atol=1e-5)
+
+
 def test_initial_weights_depend_on_the_repetition_seed_only():
     a = BatchedMLP((4, 8, 2), seeds=[0, 1, 2], stream=1)
     b = BatchedMLP((4, 8, 2), seeds=[2, 9], stream=1)
@@ -93,8 +110,11 @@ def test_rollout_sampler_takes_the_reference_rules_decisions(sigmas, explicit):
         differ += int((got != want).sum())
     assert (sampler.explicit is not None) is explicit
     assert differ <= 2  # only where a draw sits within rounding of the threshold
-    # the clean policy (no noise): action 1 with probability p1
-    clean = _TwoActionSampler(np.random.default_rng(3), (1, 200_000), None)
-    actions = np.empty((1, 200_000), dtype=np.int64)
-    clean(np.full((1, 200_000), 0.8, dtype=np.float32), actions)
-    assert actions.mean() == pytest.approx(1 / (1 + np.exp(-0.8)), abs=0.005)
+    # the clean policy (no noise), decision by decision: action 1 iff u >= 1 - p1
+    clean = _TwoActionSampler(np.random.default_rng(3), shape, None)
+    clean_u = np.random.default_rng(3).random((64, *shape))
+    for i in range(64):
+        clean(gaps[i], got)
+        want = two_action_actions(gaps[i], None, None, clean_u[i])
+        assert int((got != want).sum()) <= 2
+    assert 0.3 < got.mean() < 0.7

@@ -118,12 +118,13 @@ def _one_update(cfg, chunk_rows, monkeypatch):
     a, c = trainer._update(roll)
     trainer.pool.close()
     nets = [trainer.actor] + ([trainer.critic] if trainer.critic else [])
-    return roll, a, c, [p.detach().clone() for net in nets for p in net.params]
+    # the accumulated gradients (Adam's first step moves by ~lr * sign(g) only)
+    return roll, a, c, [p.grad.clone() for net in nets for p in net.params]
 
 
 def test_update_in_chunks_equals_one_pass(monkeypatch):
     """Chunks of a few rows (repetitions leaving as their packed steps run out) give the
-    losses and the Adam step of a single pass over the whole [R, S] batch."""
+    losses and the gradients of a single pass over the whole [R, S] batch."""
     for algo, extra in (("reinforce", {}), ("actor-critic", {"depth": 5})):
         cfg = build_config({"algo": algo, "repetitions": 3, **extra})
         roll, a1, c1, p1 = _one_update(cfg, 10**9, monkeypatch)
@@ -134,4 +135,5 @@ def test_update_in_chunks_equals_one_pass(monkeypatch):
         if c1 is not None:
             np.testing.assert_allclose(c2, c1, rtol=1e-5)
         for x, y in zip(p1, p2):
-            torch.testing.assert_close(x, y, rtol=1e-5, atol=1e-6)
+            assert x.abs().max() > 0
+            torch.testing.assert_close(x, y, rtol=1e-4, atol=1e-5)
