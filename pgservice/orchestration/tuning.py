@@ -620,7 +620,7 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     client = MlflowClient(spec.tracking_uri)
     if not resume:
         Path(spec.storage, spec.name).mkdir(parents=True, exist_ok=True)
-        Path(spec.storage, spec.name, SWEEP_FILE).write_text(json.dumps(asdict(spec), indent=2))
+        _write_spec(spec)
     started = time.perf_counter()
     os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's own console output off: pgservice shows its view
     # Frequent trial checkpoints force experiment snapshots (num_to_keep=2), which is what
@@ -629,6 +629,8 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     init_ray(address)
     live = LiveTrials(names, progress)
     tuner = _tuner(spec, live, restore=resume)
+    if resume:  # the state checked out: keep settings given again (and a moved storage) for the next resume
+        _write_spec(spec)
     status = "FAILED"
     try:
         with live:
@@ -668,6 +670,17 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
     if output is not None:
         output.write_text(json.dumps(summary, indent=2, default=str))
     return summary
+
+
+def _write_spec(spec: SweepSpec) -> None:
+    """pgservice_sweep.json, replaced atomically (a resume reads it back), unless unchanged."""
+    path = Path(spec.storage, spec.name, SWEEP_FILE)
+    text = json.dumps(asdict(spec), indent=2)
+    if path.exists() and path.read_text() == text:
+        return
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
 
 
 def _reconcile(client, spec: SweepSpec, status: str, trial_id: str | None = None) -> None:

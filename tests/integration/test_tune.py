@@ -161,11 +161,14 @@ def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
     os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
     time.sleep(3)
-    proc = run_cli(["tune", "--algo", "reinforce", "--resume", "r1", "--no-progress", "--output", "out.json"],
-                   tmp_path, timeout=900)
+    proc = run_cli(["tune", "--algo", "reinforce", "--resume", "r1", "--no-progress", "--output", "out.json",
+                    "--checkpoint-seconds", "2"], tmp_path, timeout=900)
     assert proc.returncode == 0, proc.stderr[-4000:]
     out = json.loads((tmp_path / "out.json").read_text())
     assert len(out["trials"]) == 4 and all(t["status"] == "TERMINATED" for t in out["trials"])
+    # a setting given again on --resume is kept for the next resume
+    saved = json.loads(next(tmp_path.rglob("r1/pgservice_sweep.json")).read_text())
+    assert saved["checkpoint_seconds"] == 2
     kinds = runs_by_kind(client, "pgservice-tune-reinforce")
     assert len(kinds["sweep"]) == 1
     assert len(kinds["trial"]) == 4, [r.data.tags.get("trial_id") for r in kinds["trial"]]
