@@ -7,7 +7,8 @@ ended (including Gymnasium's autoreset step) are masked out and never reach the 
 The loop runs once per vector-env step, so it is written for small batches: every array it
 touches per step is preallocated and written in place, random numbers are drawn DRAW_CHUNK
 steps at a time, and two-action envs (CartPole) take a path that needs only the logit gap
-l1 - l0 (policy.RolloutPolicy). benchmarks/RESULTS.md has the per-step costs.
+l1 - l0 (policy.NumpyPolicy.gap, sampled by _TwoActionSampler). benchmarks/RESULTS.md has
+the per-step costs.
 """
 
 from __future__ import annotations
