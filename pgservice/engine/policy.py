@@ -59,7 +59,7 @@ class BatchedMLP:
 
     def numpy_policy(self, rows: slice = slice(None)) -> NumpyPolicy:
         """The networks of `rows` as of this moment, for one rollout (numpy, no autograd)."""
-        return NumpyPolicy([p.detach().numpy()[rows] for p in self.params])
+        return NumpyPolicy([a[rows] for a in self._np])
 
     def keep(self, rows: Sequence[int]) -> None:
         """Drop every repetition not in rows (finished repetitions stop costing compute)."""
@@ -110,11 +110,13 @@ class NumpyPolicy:
             self.gap_bias = b[..., 1:] - b[..., :1]  # [R, 1, 1]
         self._buffers: dict[tuple, list[np.ndarray]] = {}
 
-    def _hidden(self, x: np.ndarray, last: int) -> tuple[np.ndarray, list[np.ndarray]]:
+    def _hidden(self, x: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The last hidden layer's output; bufs: one per hidden layer, then the gap column
+        [R, B, 1] and the logits [R, B, out]."""
         bufs = self._buffers.get(x.shape)
         if bufs is None:
             r, b, _ = x.shape
-            sizes = [w.shape[-1] for w in self.weights[:-1]] + [last, self.weights[-1].shape[-1]]
+            sizes = [w.shape[-1] for w in self.weights[:-1]] + [1, self.weights[-1].shape[-1]]
             bufs = self._buffers[x.shape] = [np.empty((r, b, k), dtype=np.float32) for k in sizes]
         if len(self.weights) == 1 and x.shape[-1] == self.weights[0].shape[-2] + 1:
             x = x[..., :-1]  # no hidden layer: the output layer takes the plain input
@@ -131,7 +133,7 @@ class NumpyPolicy:
 
     def logits(self, x: np.ndarray) -> np.ndarray:
         """x [R, B, in] -> logits [R, B, out]."""
-        h, bufs = self._hidden(x, 1)
+        h, bufs = self._hidden(x)
         out = bufs[-1]
         np.matmul(h, self.weights[-1], out=out)
         out += self.biases[-1]
@@ -139,7 +141,7 @@ class NumpyPolicy:
 
     def gap(self, x: np.ndarray) -> np.ndarray:
         """x [R, B, in] or, with a column of ones appended, [R, B, in+1] -> l1 - l0 [R, B]."""
-        h, bufs = self._hidden(x, 1)
+        h, bufs = self._hidden(x)
         out = bufs[-2]
         np.matmul(h, self.gap_weight, out=out)
         out += self.gap_bias

@@ -280,9 +280,9 @@ class Trainer:
         which halves the work against the padded [R, f, T] record on CartPole. Each loss is
         a sum over steps, so its gradient is accumulated over chunks of about
         UPDATE_CHUNK_ROWS rows (repetitions x steps): a chunk's activations stay in cache,
-        which makes an update about 40% faster than one pass over [R, S, 64], and a chunk
-        leaves out the repetitions whose steps have all been seen, so the padding of the
-        shorter ones costs little (RESULTS.md).
+        which made an update about 40% faster than one pass over [R, S, 64]. A chunk leaves
+        out the repetitions whose steps have all been seen (no measurable gain on CartPole,
+        RESULTS.md; it keeps the shorter ones' padding out of the arithmetic).
         """
         cfg = self.config
         r, f, horizon = roll.actions.shape
