@@ -15,7 +15,8 @@ HTTP 429/5xx, a locked sqlite database) is retried with backoff, in order, for u
 waits in the queue, so an MLflow server that restarts within the window loses nothing.
 Retried writes are idempotent: metrics are re-sent with their original timestamps (MLflow
 drops exact duplicates), tags and artifacts overwrite, and a run is created once (a token
-tag is looked up before creating it again). A write that fails for good (permanent error, or
+tag is looked up before creating it again, and a run created on a retry looks again when it
+ends and deletes a late-committed twin, tag `pgservice.duplicate_of`). A write that fails for good (permanent error, or
 the window passed) makes the writer *failed*: it writes nothing more (later writes would
 leave gaps), barrier() and close() raise TrackingError naming the first failure, and only
 `end` (marking runs FAILED/KILLED) is still tried, once.
@@ -37,6 +38,7 @@ from pgservice.engine.config import one_line
 METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 PARENT_TAG = "mlflow.parentRunId"
 TOKEN_TAG = "pgservice.create_token"
+DUPLICATE_TAG = "pgservice.duplicate_of"  # on a second run a lost creation request left behind
 RETRY_SECONDS = 300.0
 
 
@@ -220,6 +222,7 @@ class _Handler:
         self.experiments: dict[str, str] = {}
         self.errors: list[str] = []
         self.retrying = False  # the current op was tried before (create looks for its token)
+        self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
         self.outage_seconds = 0.0  # time writes spent failing before they went through
         # One window per outage: it starts at the first failure and ends at the next success,
         # whichever op that is, so a server that flaps cannot stretch a commit without bound.
@@ -295,6 +298,10 @@ class _Handler:
             run = found[0] if found else None
         if run is None:
             run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
+            if self.retrying:
+                # The lost attempt may still be committed after the lookup above: look again
+                # when the run ends and delete any second run carrying the token.
+                self.recheck[key] = (exp_id, token)
         self.runs[key] = run.info.run_id
         items = [Param(k, v) for k, v in params.items()]
         for i in range(0, len(items), 100):
@@ -358,3 +365,19 @@ class _Handler:
     def op_end(self, key: str, status: str) -> None:
         if key in self.runs:
             self.client.set_terminated(self.runs[key], status)
+            if key in self.recheck:
+                self._drop_duplicates(key, *self.recheck[key])
+
+    def _drop_duplicates(self, key: str, exp_id: str, token: str) -> None:
+        """Delete (soft) the runs with this key's creation token other than the one in use.
+
+        Such a run is a creation request that timed out on the client but was committed by
+        the server after the retry had looked for it: empty, never written to by pgservice.
+        """
+        ours = self.runs[key]
+        for run in self.client.search_runs([exp_id], filter_string=f"tags.`{TOKEN_TAG}` = '{token}'"):
+            if run.info.run_id != ours:
+                self.client.set_tag(run.info.run_id, DUPLICATE_TAG, ours)
+                self.client.set_terminated(run.info.run_id, "KILLED")
+                self.client.delete_run(run.info.run_id)
+        del self.recheck[key]

@@ -11,7 +11,7 @@ from mlflow.exceptions import MlflowException, RestException
 
 from pgservice.engine.config import build_config
 from pgservice.tracking.mlflow_runs import MlflowReporter
-from pgservice.tracking.writer import TOKEN_TAG, _Handler, transient
+from pgservice.tracking.writer import DUPLICATE_TAG, TOKEN_TAG, _Handler, transient
 
 
 @pytest.mark.parametrize("err,expected", [
@@ -53,6 +53,29 @@ def test_run_creation_is_idempotent_across_retries(tmp_path):
     assert handler.runs["set"] == first
     exp = handler.client.get_experiment_by_name("exp")
     assert len(handler.client.search_runs([exp.experiment_id])) == 1
+
+
+def test_a_late_committed_twin_of_a_retried_creation_is_deleted_when_the_run_ends(tmp_path):
+    handler = _Handler(f"sqlite:///{tmp_path / 'm.db'}")
+    handler.op_create("other", "exp", None, "other", {}, {})  # a run created on a first attempt
+    tags = {"pgservice.kind": "repetition"}
+    args = ("rep0", "exp", None, "rep-0", tags, {"seed": "1"})
+    handler.retrying = True  # the first attempt timed out; nothing carries its token yet
+    handler.op_create(*args)
+    ours = handler.runs["rep0"]
+    exp = handler.client.get_experiment_by_name("exp")
+    # Now the server commits the first attempt's request: a second run with the same token.
+    twin = handler.client.create_run(exp.experiment_id, run_name="rep-0", tags=dict(tags)).info.run_id
+    handler.op_end("other", "FINISHED")
+    assert handler.client.get_run(twin).info.lifecycle_stage == "active"  # only rep0's end looks
+    handler.op_end("rep0", "FINISHED")
+    gone = handler.client.get_run(twin)
+    assert gone.info.lifecycle_stage == "deleted" and gone.info.status == "KILLED"
+    assert gone.data.tags[DUPLICATE_TAG] == ours
+    kept = handler.client.get_run(ours)
+    assert kept.info.lifecycle_stage == "active" and kept.info.status == "FINISHED"
+    assert kept.data.params == {"seed": "1"}
+    assert {r.info.run_id for r in handler.client.search_runs([exp.experiment_id])} == {ours, handler.runs["other"]}
 
 
 class _Recorder:
