@@ -57,6 +57,9 @@ def objective_of(rows: list[dict[str, Any]]) -> tuple[float, int, float]:
 # -- what a trial gets --------------------------------------------------------------------
 
 
+ORPHAN_TAG = "pgservice.orphaned"  # runs of a trial the resumed sweep does not know and did not redo
+
+
 @dataclass
 class SweepSpec:
     """Everything a trial needs besides its sampled point; saved beside Tune's state."""
@@ -710,7 +713,10 @@ def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str], entries: list
     A trial that started after the driver's last experiment snapshot and then the driver was
     killed is unknown to the resumed sweep: the restored searcher suggests the same set again
     under a new trial id, which trains it again with the same seeds. The old trial's runs are
-    then duplicates, and the sweep keeps exactly its planned trials.
+    then duplicates, and the sweep keeps exactly its planned trials. An unknown trial whose
+    set was not trained again is kept, tagged `pgservice.orphaned` (ended KILLED by
+    _reconcile if it was running): its runs are the only record of that work, but it is
+    not part of the sweep, and `pgservice report` leaves it out.
     """
     exp = client.get_experiment_by_name(spec.experiment)
     if exp is None:
@@ -723,10 +729,14 @@ def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str], entries: list
              and r.data.tags.get("trial_id") not in trial_ids
              and tuple(_same(r.data.params.get(n)) for n in names) in trained}  # its set was trained again
     stale.discard(None)
+    orphaned = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"
+                and r.data.tags.get("trial_id") not in trial_ids} - stale - {None}
     for run in runs:
         if run.data.tags.get("trial_id") in stale:
             client.set_tag(run.info.run_id, "pgservice.superseded", "a resumed sweep trained this set again")
             client.delete_run(run.info.run_id)
+        elif run.data.tags.get("trial_id") in orphaned and ORPHAN_TAG not in run.data.tags:
+            client.set_tag(run.info.run_id, ORPHAN_TAG, "a trial of a killed driver that the resumed sweep does not include")
 
 
 def register_best(client, spec: SweepSpec, best: dict[str, Any]) -> dict[str, Any] | None:

@@ -92,6 +92,8 @@ def load_study(tracking_uri: str, experiment: str, run_id: str | None = None) ->
     runs = mlflow.search_runs([exp.experiment_id], filter_string=f"tags.`pgservice.sweep` = '{sweep_id}'",
                               max_results=100000)
     kind = parent["tags.pgservice.kind"]
+    if "tags.pgservice.orphaned" in runs:  # a killed driver's trial the resumed sweep left out
+        runs = runs[runs["tags.pgservice.orphaned"].isna()]
     trials = runs[runs["tags.pgservice.kind"] == "trial"]
     reps = runs[runs["tags.pgservice.kind"] == "repetition"]
     groups = []
