@@ -21,6 +21,7 @@ app = typer.Typer(
     add_completion=False,
     no_args_is_help=True,
     pretty_exceptions_enable=False,
+    rich_markup_mode=None,  # help texts show defaults in [brackets]: not markup
     help="Experiment orchestration for policy-gradient RL on Gymnasium (REINFORCE, actor-critic).",
 )
 

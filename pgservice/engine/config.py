@@ -77,6 +77,11 @@ class TrainConfig(BaseModel):
     def _check(self) -> TrainConfig:
         if self.retrain_min > self.retrain_max:
             raise ValueError("retrain_min must not exceed retrain_max")
+        if self.algo == "actor-critic" and not (self.bootstrap or self.baseline):
+            raise ValueError("actor-critic needs bootstrap or baseline (or both); with neither it is REINFORCE: "
+                             "use algo reinforce")
+        if self.validation_threshold == 0:
+            raise ValueError("validation_threshold must not be 0: the retraining length k scales by it (SPEC.md)")
         return self
 
     @property
@@ -88,13 +93,11 @@ class TrainConfig(BaseModel):
             return "ac-full"
         if self.bootstrap:
             return "ac-bootstrap"
-        if self.baseline:
-            return "ac-baseline"
-        return "ac-none"
+        return "ac-baseline"  # _check: an actor-critic has bootstrap or baseline
 
     @property
     def uses_critic(self) -> bool:
-        return self.algo == "actor-critic" and (self.bootstrap or self.baseline)
+        return self.algo == "actor-critic"
 
     def seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.repetitions)]
@@ -103,8 +106,10 @@ class TrainConfig(BaseModel):
 def format_validation_error(err: ValidationError, source: str = "config") -> str:
     """One line naming the first bad field, e.g. "config: sigma: must be >= 0 (got -1)"."""
     first = err.errors()[0]
-    loc = ".".join(str(p) for p in first["loc"]) or "(root)"
     msg = first["msg"]
+    if not first["loc"] and first["type"] == "value_error":  # a check across fields: its message names them
+        return f"{source}: {msg.removeprefix('Value error, ')}"
+    loc = ".".join(str(p) for p in first["loc"]) or "(root)"
     if first["type"] == "extra_forbidden":
         msg = "unknown field"
     got = first.get("input")

@@ -43,9 +43,14 @@ class Protocol:
     retrain_max: int = 100
 
     def retrain_episodes(self, score: float) -> int:
-        """k = round(10 + 90 (475 - s) / 475), clamped to [10, 100] (SPEC.md)."""
+        """k = round(10 + 90 (475 - s) / 475), clamped to [10, 100] (SPEC.md).
+
+        round is Python's (halves to even: s = 451.25 gives round(14.5) = 14). The scale is
+        |threshold|, so an env with negative returns (a threshold of -100) retrains longer
+        the further below it a score is, as CartPole does; the config rejects a threshold of 0.
+        """
         span = self.retrain_max - self.retrain_min
-        k = round(self.retrain_min + span * (self.threshold - score) / self.threshold)
+        k = round(self.retrain_min + span * (self.threshold - score) / abs(self.threshold))
         return int(min(max(k, self.retrain_min), self.retrain_max))
 
 

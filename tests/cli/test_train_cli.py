@@ -158,3 +158,16 @@ def test_tune_config_file_trains_its_selected_set(tmp_path):
     assert (cfg.algo, cfg.sigma, cfg.gamma, cfg.update_every, cfg.budget) == ("reinforce", 0.0671, 0.9975, 10, 10000)
     cfg = merged_config(repo / "tune_configs" / "actor_critic.yaml", {"budget": 500})
     assert (cfg.algo, cfg.sigma, cfg.depth, cfg.budget) == ("actor-critic", 0.0449, 100, 500)
+
+
+@pytest.mark.parametrize("command,shown", [
+    ("tune", ["[sqlite under ./mlruns]", "[pgservice-tune-<algo>]", "[a local Ray]", "[<algo>-<search>-<time>]"]),
+    ("report", ["[the newest]", "[reports/<experiment>/]"]),
+    ("train", ["[sqlite under ./mlruns]"]),
+])
+def test_help_shows_the_defaults_written_in_brackets(command, shown, tmp_path):
+    proc = run_cli([command, "--help"], tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    text = " ".join(proc.stdout.split())  # help wraps long lines
+    for default in shown:
+        assert default in text, (default, proc.stdout)

@@ -44,6 +44,14 @@ def test_retrain_length_k(score, k):
     assert P.retrain_episodes(score) == k
 
 
+def test_retrain_length_k_rounds_halves_to_even_and_scales_by_a_negative_threshold():
+    assert P.retrain_episodes(451.25) == 14  # round(14.5): Python's rounding, halves to even
+    neg = Protocol(threshold=-100.0)
+    assert neg.retrain_episodes(-110.0) == 19  # 10 + 90 * 10 / 100
+    assert neg.retrain_episodes(-101.0) == 11
+    assert neg.retrain_episodes(-500.0) == 100
+
+
 def test_retraining_needs_k_episodes_and_criterion_again():
     life = Lifecycle(P)
     trained(life, 490.0, 10)
