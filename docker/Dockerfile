@@ -29,5 +29,6 @@ RUN useradd --create-home --uid 1000 pgservice && mkdir -p /tune /mlartifacts /r
     && chown pgservice /tune /mlartifacts /reports
 USER pgservice
 WORKDIR /home/pgservice
-ENV PGSERVICE_HOME=/home/pgservice
+ENV PGSERVICE_HOME=/home/pgservice \
+    PGSERVICE_CONFIGS=/opt/pgservice/tune_configs
 CMD ["pgservice", "--help"]

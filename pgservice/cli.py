@@ -334,12 +334,16 @@ def _print_report(console, result) -> None:
 
 
 def _repo_file(name: str, flag: str = "--config") -> Path:
-    """A tune_configs file: ./tune_configs first, then the one beside the package."""
-    repo = Path(__file__).resolve().parents[1] / "tune_configs"
-    for c in (Path.cwd() / "tune_configs", repo):
+    """A tune_configs file: ./tune_configs, then $PGSERVICE_CONFIGS (the image sets it), then
+    the directory beside the package (a source checkout)."""
+    places = [Path.cwd() / "tune_configs"]
+    if os.environ.get("PGSERVICE_CONFIGS"):
+        places.append(Path(os.environ["PGSERVICE_CONFIGS"]))
+    places.append(Path(__file__).resolve().parents[1] / "tune_configs")
+    for c in places:
         if (c / name).exists():
             return c / name
-    raise ConfigError(f"{flag}: no {name} in ./tune_configs or {repo}; pass {flag} FILE")
+    raise ConfigError(f"{flag}: no {name} in {', '.join(str(c) for c in places)}; pass {flag} FILE")
 
 
 def _default_space_file(algo: str) -> Path:

@@ -8,9 +8,11 @@ if [ ! -x .venv/bin/python ]; then
   "$PYTHON" -m venv .venv
 fi
 PIP=(.venv/bin/python -m pip --disable-pip-version-check -q)
-# A plain `torch` requirement would pull a multi-GB CUDA build; the CPU wheel comes first.
+# A plain `torch` requirement would pull a multi-GB CUDA build from PyPI; torch comes first,
+# from pip's configured index (this project's machines hold the CPU wheel) or, when
+# TORCH_INDEX_URL is set, from that index (https://download.pytorch.org/whl/cpu elsewhere).
 if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
-  "${PIP[@]}" install "torch==${PGSERVICE_TORCH_VERSION:-2.13.0}"
+  "${PIP[@]}" install ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"} "torch==${PGSERVICE_TORCH_VERSION:-2.13.0}"
 fi
 stamp=.venv/.pgservice-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)

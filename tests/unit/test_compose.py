@@ -94,3 +94,27 @@ def test_dockerfile_builds_one_image_with_cpu_torch_and_the_project():
     for svc in ("mlflow", "ray-head", "ray-worker", "pgservice"):
         assert SERVICES[svc]["image"] == "pgservice:latest"
     assert SERVICES["mlflow"]["build"]["dockerfile"] == "docker/Dockerfile"
+
+
+def test_the_image_points_the_cli_at_the_tune_configs_it_copies():
+    text = (REPO / "docker" / "Dockerfile").read_text()
+    # pip installs the package into site-packages, away from tune_configs: the image names them
+    workdir = re.findall(r"^WORKDIR (\S+)", text.split("COPY tune_configs")[0], re.M)[-1]
+    assert "COPY tune_configs ./tune_configs" in text
+    assert f"PGSERVICE_CONFIGS={workdir}/tune_configs" in text
+
+
+def test_cli_finds_tune_configs_through_pgservice_configs(tmp_path, monkeypatch):
+    from pgservice.cli import _repo_file
+
+    configs = tmp_path / "configs"
+    configs.mkdir()
+    (configs / "reinforce.yaml").write_text((REPO / "tune_configs" / "reinforce.yaml").read_text())
+    elsewhere = tmp_path / "home"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    monkeypatch.setenv("PGSERVICE_CONFIGS", str(configs))
+    assert _repo_file("reinforce.yaml", "--space") == configs / "reinforce.yaml"
+    (elsewhere / "tune_configs").mkdir()
+    (elsewhere / "tune_configs" / "reinforce.yaml").write_text("space: {}\n")
+    assert _repo_file("reinforce.yaml", "--space") == elsewhere / "tune_configs" / "reinforce.yaml"  # ./ first
