@@ -22,7 +22,8 @@ WORKDIR /opt/pgservice
 COPY pyproject.toml README.md ./
 COPY pgservice ./pgservice
 COPY tune_configs ./tune_configs
-RUN pip install . "psycopg2-binary>=2.9"
+# [cluster]: Ray with its dashboard, which serves the Ray UI and `ray job submit` on the head.
+RUN pip install ".[cluster]" "psycopg2-binary>=2.9"
 
 # Unprivileged user; Tune's shared storage and MLflow's artifacts live on volumes.
 RUN useradd --create-home --uid 1000 pgservice && mkdir -p /tune /mlartifacts /reports \

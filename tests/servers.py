@@ -110,9 +110,15 @@ class RayCluster:
             subprocess.run([self.ray, *args], env=self.env, stdout=log, stderr=subprocess.STDOUT, check=True,
                            timeout=180)
 
-    def start_head(self, cpus: int) -> None:
+    def start_head(self, cpus: int, dashboard: bool = False) -> None:
+        """With dashboard, the head also serves the Ray UI and the jobs API at self.dashboard."""
+        extra = ["--include-dashboard=false"]
+        if dashboard:
+            port = free_port()
+            self.dashboard = f"http://127.0.0.1:{port}"
+            extra = ["--include-dashboard=true", "--dashboard-host=127.0.0.1", f"--dashboard-port={port}"]
         self._run(["start", "--head", "--node-ip-address=127.0.0.1", f"--port={self.port}", f"--num-cpus={cpus}",
-                   "--include-dashboard=false", "--disable-usage-stats"], "head")
+                   *extra, "--disable-usage-stats"], "head")
 
     def add_worker(self, cpus: int) -> None:
         self._run(["start", f"--address={self.address}", "--node-ip-address=127.0.0.1", f"--num-cpus={cpus}",

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import subprocess
@@ -588,11 +589,23 @@ def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
                 ],
                 "mlflow_run_id": m.get("mlflow_run_id"),
                 "node_id": m.get("pgservice_node_id"),
-                "error": str(res.error).splitlines()[0] if res.error else None,
+                "error": error_line(res.error) if res.error else None,
             }
         )
     entries.sort(key=lambda e: -(e["objective"] if e["objective"] is not None else -1e18))
     return entries
+
+
+_EXCEPTION_LINE = re.compile(r"^(?:[A-Za-z_][\w.]*\.)?[A-Za-z_]\w*(?:Error|Exception|Exit|Interrupt)\b.*")
+
+
+def error_line(error: BaseException | str) -> str:
+    """The line of a trial's error that names it: Tune wraps the trial's exception in a
+    RayTaskError whose first line is the task ("ray::ImplicitFunc.train() (pid=...)"), and
+    the exception itself ("RuntimeError: ...") is the last line of its traceback."""
+    lines = [ln.strip() for ln in str(error).splitlines() if ln.strip()]
+    named = [ln for ln in lines if _EXCEPTION_LINE.match(ln)]
+    return (named[-1] if named else lines[0] if lines else type(error).__name__)[:500]
 
 
 def _trial_id(res, ids: dict[str, str]) -> str | None:
@@ -828,14 +841,17 @@ def results_table(entries: list[dict[str, Any]], names: list[str]):
 
     short = {"update_every": "f", "depth": "n"}
     t = Table(title="sets by objective: validated repetitions, then mean validation return")
-    for col in ["#", "trial", *[short.get(n, n) for n in names], "solved", "mean val", "status"]:
+    errors = any(e.get("error") for e in entries)
+    for col in ["#", "trial", *[short.get(n, n) for n in names], "solved", "mean val", "status",
+                *(["error"] if errors else [])]:
         t.add_column(col)
     for i, e in enumerate(entries, 1):
         reps = e["repetitions"]
         mv = e["mean_validation_return"]
         t.add_row(str(i), str(e["trial_id"]).split("_")[-1], *[str(e["params"][n]) for n in names],
                   f"{e['solved']}/{len(reps)}" if reps else "-",
-                  "-" if mv is None or mv != mv else f"{mv:.2f}", e["status"])
+                  "-" if mv is None or mv != mv else f"{mv:.2f}", e["status"],
+                  *([e.get("error") or ""] if errors else []))
     return t
 
 

@@ -2,6 +2,8 @@
 worker node with token auth, all on 127.0.0.1, and `pgservice tune --address` against them."""
 
 import json
+import subprocess
+import sys
 
 import gymnasium as gym
 import numpy as np
@@ -24,7 +26,7 @@ def stack(tmp_path_factory):
     cluster = RayCluster(root)
     try:
         server.start()
-        cluster.start_head(cpus=1)
+        cluster.start_head(cpus=1, dashboard=True)
         cluster.add_worker(cpus=1)
         yield {"root": root, "server": server, "cluster": cluster, "db": db}
     finally:
@@ -103,3 +105,32 @@ def test_tune_refuses_a_cluster_without_the_token(stack, tmp_path):
     from mlflow import MlflowClient
 
     assert MlflowClient(stack["server"].uri).get_experiment_by_name("pgservice-tune-reinforce") is None
+
+
+def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tmp_path):
+    """README: `ray job submit` to the head works (the dashboard's jobs API, token auth on)."""
+    from mlflow import MlflowClient
+
+    cluster, server = stack["cluster"], stack["server"]
+    out = tmp_path / "job.json"
+    entry = [sys.executable, "-m", "pgservice", "train", "--budget", "100", "--repetitions", "1", "--seed", "4",
+             "--validation-episodes", "20", "--tracking-uri", server.uri, "--experiment", "jobs", "--output", str(out),
+             "--no-progress", "--no-log-models"]
+    submit = [cluster.ray, "job", "submit", "--address", cluster.dashboard, "--submission-id", "pgservice-job-1", "--",
+              *entry]
+    refused = subprocess.run(submit, env={**cluster.env, "RAY_AUTH_TOKEN": "wrong-token"}, capture_output=True,
+                             text=True, timeout=300)
+    assert refused.returncode != 0 and not out.exists(), refused.stdout[-2000:] + refused.stderr[-2000:]
+    proc = subprocess.run(submit, env=cluster.env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    status = subprocess.run([cluster.ray, "job", "status", "--address", cluster.dashboard, "pgservice-job-1"],
+                            env=cluster.env, capture_output=True, text=True, timeout=120)
+    assert "SUCCEEDED" in status.stdout + status.stderr, status.stdout + status.stderr
+    summary = json.loads(out.read_text())
+    assert len(summary["repetitions"]) == 1 and summary["repetitions"][0]["seed"] == 4
+    client = MlflowClient(server.uri)
+    exp = client.get_experiment_by_name("jobs")
+    runs = client.search_runs([exp.experiment_id])
+    assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs)
+    rep = next(r for r in runs if r.info.run_id == summary["repetitions"][0]["mlflow_run_id"])
+    assert len(client.get_metric_history(rep.info.run_id, "train_return")) == summary["repetitions"][0]["train_episodes"]

@@ -89,7 +89,7 @@ def test_dockerfile_builds_one_image_with_cpu_torch_and_the_project():
     text = (REPO / "docker" / "Dockerfile").read_text()
     assert text.startswith("#") and "FROM python:3.11" in text
     assert "torch==${TORCH_VERSION}" in text and "ARG TORCH_VERSION=2.13.0" in text
-    assert "COPY pgservice ./pgservice" in text and "pip install ." in text
+    assert "COPY pgservice ./pgservice" in text and 'pip install ".[cluster]"' in text  # Ray with its dashboard
     assert "USER pgservice" in text
     for svc in ("mlflow", "ray-head", "ray-worker", "pgservice"):
         assert SERVICES[svc]["image"] == "pgservice:latest"
