@@ -125,7 +125,7 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     status = subprocess.run([cluster.ray, "job", "status", "--address", cluster.dashboard, "pgservice-job-1"],
                             env=cluster.env, capture_output=True, text=True, timeout=120)
-    assert "SUCCEEDED" in status.stdout + status.stderr, status.stdout + status.stderr
+    assert "Job 'pgservice-job-1' succeeded" in status.stdout + status.stderr, status.stdout + status.stderr
     summary = json.loads(out.read_text())
     assert len(summary["repetitions"]) == 1 and summary["repetitions"][0]["seed"] == 4
     client = MlflowClient(server.uri)

@@ -201,7 +201,6 @@ def test_failed_trial_shows_failed_and_a_retried_trial_matches_an_uninterrupted_
     assert fail["trials"][0]["status"] == "ERROR"
     # the line that names the error, in --output and in the sweep table (not Tune's "ray::..." header)
     assert fail["trials"][0]["error"] == "RuntimeError: injected fault after 5 updates"
-    print("FAILING TABLE:", failing.stdout[-3000:])
     assert "RuntimeError" in failing.stdout
     kinds = runs_by_kind(client, "fail")
     assert [r.info.status for r in kinds["trial"]] == ["FAILED"]
