@@ -14,6 +14,8 @@ used both when searching and when replaying a trial (--confirm).
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -90,7 +92,23 @@ def load_space(path: Path, algo: str | None = None) -> SearchSpace:
             build_config({"algo": algo, **fixed, **selected, name: v}, source=where)
         dims.append(Dimension(name, kind, tuple(values)))
     build_config({"algo": algo, **fixed}, source=f"{src}: fixed")
+    _probe_grid_points(src, algo, {**fixed, **selected}, [d for d in dims if d.kind == "grid"])
     return SearchSpace(algo=algo, fixed=dict(fixed), dimensions=dims, selected=dict(selected), source=src)
+
+
+GRID_POINTS_PROBED = 4096  # grids up to this many points are checked point by point
+
+
+def _probe_grid_points(src: str, algo: str, base: dict[str, Any], grids: list[Dimension]) -> None:
+    """Checks across fields (actor-critic needs bootstrap or baseline, retrain_min <=
+    retrain_max) can fail for a combination of values each of which is fine alone: try every
+    point of the grids (the report's are 75 and 225 points), or, past GRID_POINTS_PROBED,
+    every combination of the boolean grids."""
+    if math.prod(len(d.values) for d in grids) > GRID_POINTS_PROBED:
+        grids = [d for d in grids if all(isinstance(v, bool) for v in d.values)]
+    for combo in itertools.product(*(d.values for d in grids)):
+        point = dict(zip((d.name for d in grids), combo))
+        build_config({"algo": algo, **base, **point}, source=f"{src}: space point {point}")
 
 
 def point_to_config(space: SearchSpace, point: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:

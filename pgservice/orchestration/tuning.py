@@ -596,16 +596,26 @@ def sweep_table(result_grid, names: list[str]) -> list[dict[str, Any]]:
     return entries
 
 
-_EXCEPTION_LINE = re.compile(r"^(?:[A-Za-z_][\w.]*\.)?[A-Za-z_]\w*(?:Error|Exception|Exit|Interrupt)\b.*")
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
 
 
 def error_line(error: BaseException | str) -> str:
-    """The line of a trial's error that names it: Tune wraps the trial's exception in a
-    RayTaskError whose first line is the task ("ray::ImplicitFunc.train() (pid=...)"), and
-    the exception itself ("RuntimeError: ...") is the last line of its traceback."""
-    lines = [ln.strip() for ln in str(error).splitlines() if ln.strip()]
-    named = [ln for ln in lines if _EXCEPTION_LINE.match(ln)]
-    return (named[-1] if named else lines[0] if lines else type(error).__name__)[:500]
+    """The line of a trial's error that names it.
+
+    Tune wraps the trial's exception in a RayTaskError whose first line is the task
+    ("ray::ImplicitFunc.train() (pid=...)"), then the indented frames, then the exception
+    ("RuntimeError: ..."). So: after the last header (a "ray::" line or "Traceback (most
+    recent call last):"), the first line that is not indented. Without a header, the first line.
+    """
+    lines = [ln.rstrip() for ln in _ANSI.sub("", str(error)).splitlines() if ln.strip()]
+    if not lines:
+        return type(error).__name__ if isinstance(error, BaseException) else "(no message)"
+    headers = [i for i, ln in enumerate(lines) if ln.startswith(("ray::", "Traceback (most recent call last)"))]
+    if headers:
+        after = [ln for ln in lines[headers[-1] + 1 :] if not ln[0].isspace()]
+        if after:
+            return after[0][:500]
+    return lines[0].strip()[:500]
 
 
 def _trial_id(res, ids: dict[str, str]) -> str | None:

@@ -298,10 +298,10 @@ class _Handler:
             run = found[0] if found else None
         if run is None:
             run = self.client.create_run(exp_id, run_name=run_name, tags=tags)
-            if self.retrying:
-                # The lost attempt may still be committed after the lookup above: look again
-                # when the run ends and delete any second run carrying the token.
-                self.recheck[key] = (exp_id, token)
+        if self.retrying:
+            # A lost attempt may still be committed after the lookup above: look again when
+            # the run ends and delete any second run carrying the token.
+            self.recheck[key] = (exp_id, token)
         self.runs[key] = run.info.run_id
         items = [Param(k, v) for k, v in params.items()]
         for i in range(0, len(items), 100):
@@ -375,9 +375,16 @@ class _Handler:
         the server after the retry had looked for it: empty, never written to by pgservice.
         """
         ours = self.runs[key]
-        for run in self.client.search_runs([exp_id], filter_string=f"tags.`{TOKEN_TAG}` = '{token}'"):
-            if run.info.run_id != ours:
-                self.client.set_tag(run.info.run_id, DUPLICATE_TAG, ours)
-                self.client.set_terminated(run.info.run_id, "KILLED")
-                self.client.delete_run(run.info.run_id)
+        try:
+            for run in self.client.search_runs([exp_id], filter_string=f"tags.`{TOKEN_TAG}` = '{token}'"):
+                if run.info.run_id != ours:
+                    self.client.set_tag(run.info.run_id, DUPLICATE_TAG, ours)
+                    self.client.set_terminated(run.info.run_id, "KILLED")
+                    self.client.delete_run(run.info.run_id)
+        except Exception as err:  # noqa: BLE001
+            if transient(err):
+                raise  # apply() retries the whole op_end; set_terminated is idempotent
+            # A cleanup, not a write the run needs: a permanent failure must not fail the trial.
+            print(f"pgservice tracking: could not look for a duplicate of run {ours}: {one_line(err)}",
+                  file=sys.stderr, flush=True)
         del self.recheck[key]

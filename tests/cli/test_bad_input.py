@@ -219,6 +219,14 @@ def test_tune_spaces(home, before, text, needle, tmp_path):
     _run_case(home, before, ["tune", "--algo", "reinforce", "--space", str(f), "--no-progress"], needle)
 
 
+def test_tune_space_whose_grid_points_combine_into_a_bad_config(home, before, tmp_path):
+    """Each value is fine alone; bootstrap false with baseline false is not an actor-critic."""
+    f = tmp_path / "space.yaml"
+    f.write_text("algo: actor-critic\nspace: {bootstrap: {grid: [true, false]}, baseline: {grid: [true, false]}}\n")
+    _run_case(home, before, ["tune", "--algo", "actor-critic", "--space", str(f), "--no-progress"],
+              "space point {'bootstrap': False, 'baseline': False}: actor-critic needs bootstrap or baseline")
+
+
 @pytest.mark.parametrize("args,needle", OTHER, ids=[" ".join(c[0]) for c in OTHER])
 def test_ablation_and_report(home, before, args, needle):
     _run_case(home, before, [*args, *(["--no-progress"] if args[0] == "reproduce-ablation" else [])], needle)

@@ -118,11 +118,15 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
              "--no-progress", "--no-log-models"]
     submit = [cluster.ray, "job", "submit", "--address", cluster.dashboard, "--submission-id", "pgservice-job-1", "--",
               *entry]
-    refused = subprocess.run(submit, env={**cluster.env, "RAY_AUTH_TOKEN": "wrong-token"}, capture_output=True,
-                             text=True, timeout=300)
-    assert refused.returncode != 0 and not out.exists(), refused.stdout[-2000:] + refused.stderr[-2000:]
     proc = subprocess.run(submit, env=cluster.env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # the same submission with a wrong token, to the dashboard that just took the right one
+    other = [a if a != "pgservice-job-1" else "pgservice-job-2" for a in submit]
+    refused = subprocess.run(other, env={**cluster.env, "RAY_AUTH_TOKEN": "wrong-token"}, capture_output=True,
+                             text=True, timeout=300)
+    said = (refused.stdout + refused.stderr).lower()
+    print("REFUSED JOB:", said[-1500:])
+    assert refused.returncode != 0 and ("401" in said or "unauthorized" in said), said[-3000:]
     status = subprocess.run([cluster.ray, "job", "status", "--address", cluster.dashboard, "pgservice-job-1"],
                             env=cluster.env, capture_output=True, text=True, timeout=120)
     assert "Job 'pgservice-job-1' succeeded" in status.stdout + status.stderr, status.stdout + status.stderr
@@ -134,3 +138,30 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
     assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs)
     rep = next(r for r in runs if r.info.run_id == summary["repetitions"][0]["mlflow_run_id"])
     assert len(client.get_metric_history(rep.info.run_id, "train_return")) == summary["repetitions"][0]["train_episodes"]
+
+
+LOCAL_AUTH = """
+import os, subprocess, sys
+import ray
+from pgservice.orchestration.tuning import init_ray
+init_ray(None)  # the local Ray of `pgservice tune` without --address
+gcs = ray._private.worker.global_worker.node.gcs_address
+join = "import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); print('JOINED')"
+base = {k: v for k, v in os.environ.items() if not k.startswith("RAY_AUTH")}
+for label, env in (("wrong", {**base, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": "wrong-token"}),
+                   ("right", {**base, "RAY_AUTH_MODE": "token", "RAY_AUTH_TOKEN": open(os.path.expanduser(
+                       "~/.ray/auth_token")).read().strip()})):
+    p = subprocess.run([sys.executable, "-c", join, gcs], env=env, capture_output=True, text=True, timeout=120)
+    print(label, "JOINED" in p.stdout, "AuthenticationError" in p.stderr)
+ray.shutdown()
+"""
+
+
+def test_the_local_ray_takes_only_drivers_with_its_token(tmp_path):
+    """README: the local Ray listens beyond loopback (Ray binds every interface) but token
+    authentication, on by default, refuses a driver without the token."""
+    proc = subprocess.run([sys.executable, "-c", LOCAL_AUTH], cwd=tmp_path, capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith(("wrong", "right"))]
+    assert lines == ["wrong False True", "right True False"], proc.stdout[-2000:] + proc.stderr[-2000:]

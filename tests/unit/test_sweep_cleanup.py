@@ -4,9 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 from mlflow import MlflowClient
 
-from pgservice.orchestration.tuning import ORPHAN_TAG, SweepSpec, _drop_superseded
+from pgservice.orchestration.tuning import ORPHAN_TAG, SweepSpec, _drop_superseded, error_line
 from pgservice.reporting.report import load_study
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -56,3 +57,21 @@ def test_unknown_trials_superseded_if_trained_again_else_kept_tagged_and_left_ou
     study = load_study(uri, "e", sweep)
     assert sorted(g.name for g in study.groups) == ["A", "B2"]
     assert all(len(g.reps) == 1 for g in study.groups)
+
+
+@pytest.mark.parametrize("text,line", [
+    # Ray 2.61's RayTaskError: a coloured task header, indented frames, then the exception
+    ("\x1b[36mray::ImplicitFunc.train()\x1b[39m (pid=1, ip=127.0.0.1)\n  File \"a.py\", line 1, in f\n"
+     "    raise mlflow.exceptions.MlflowException(msg)\nrequests.exceptions.ReadTimeout: read timed out\n",
+     "requests.exceptions.ReadTimeout: read timed out"),
+    ("ray::ImplicitFunc.train() (pid=1)\n  File \"a.py\", line 2\n    x()\nRuntimeError: x\nKeyError: a later line\n",
+     "RuntimeError: x"),
+    ("Traceback (most recent call last):\n  File \"a\", line 1\nKeyError: 'k'\n\nThe above exception was the direct "
+     "cause of the following exception:\n\nray::ImplicitFunc.train() (pid=2)\n  File \"b\", line 3\n"
+     "RuntimeError: injected fault after 5 updates\n", "RuntimeError: injected fault after 5 updates"),
+    ("The actor died unexpectedly before finishing this task.\n\tclass_name: ImplicitFunc",
+     "The actor died unexpectedly before finishing this task."),
+    ("", "(no message)"),
+])
+def test_error_line_names_the_exception_not_the_task_header(text, line):
+    assert error_line(text) == line
