@@ -400,7 +400,10 @@ def init_ray(address: str | None) -> None:
         except Exception as err:  # noqa: BLE001 - auth, version and connection failures alike
             raise ConfigError(f"address: cannot join the Ray cluster at {address}: {one_line(err)}") from None
     else:
-        ray.init(num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1", **kwargs)
+        # address="local": a new Ray of its own, even when a `ray start` cluster runs on this
+        # machine (ray.init() without an address would join that one, and refuse num_cpus).
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
+                 **kwargs)
 
 
 def ray_samplers(space: SearchSpace) -> dict[str, Any]:

@@ -125,8 +125,7 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
     refused = subprocess.run(other, env={**cluster.env, "RAY_AUTH_TOKEN": "wrong-token"}, capture_output=True,
                              text=True, timeout=300)
     said = (refused.stdout + refused.stderr).lower()
-    print("REFUSED JOB:", said[-1500:])
-    assert refused.returncode != 0 and ("401" in said or "unauthorized" in said), said[-3000:]
+    assert refused.returncode != 0 and "invalid authentication token" in said, said[-3000:]
     status = subprocess.run([cluster.ray, "job", "status", "--address", cluster.dashboard, "pgservice-job-1"],
                             env=cluster.env, capture_output=True, text=True, timeout=120)
     assert "Job 'pgservice-job-1' succeeded" in status.stdout + status.stderr, status.stdout + status.stderr
@@ -159,7 +158,9 @@ ray.shutdown()
 
 def test_the_local_ray_takes_only_drivers_with_its_token(tmp_path):
     """README: the local Ray listens beyond loopback (Ray binds every interface) but token
-    authentication, on by default, refuses a driver without the token."""
+    authentication, on by default, refuses a driver without the token. It runs while the
+    module's `ray start` cluster is up: without --address, pgservice starts a Ray of its own
+    (ray.init() alone would join that cluster, and refused the num_cpus it is given)."""
     proc = subprocess.run([sys.executable, "-c", LOCAL_AUTH], cwd=tmp_path, capture_output=True, text=True,
                           timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
