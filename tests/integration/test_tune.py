@@ -201,7 +201,7 @@ def test_failed_trial_shows_failed_and_a_retried_trial_matches_an_uninterrupted_
     assert fail["trials"][0]["status"] == "ERROR"
     # the line that names the error, in --output and in the sweep table (not Tune's "ray::..." header)
     assert fail["trials"][0]["error"] == "RuntimeError: injected fault after 5 updates"
-    header = next(ln for ln in failing.stdout.splitlines() if "mean val" in ln)
+    header = next(ln for ln in failing.stdout.splitlines() if ln.startswith("┃") and "mean val" in ln)
     assert header.rstrip(" ┃").endswith("error"), header  # the table's last column
     assert "RuntimeError: injected" in failing.stdout  # the cell's first line (rich wraps it)
     kinds = runs_by_kind(client, "fail")
