@@ -89,6 +89,7 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
         input_example=example,
         run_id=run_id,
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+        serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
     )
     return info.model_uri
 

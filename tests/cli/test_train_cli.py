@@ -1,6 +1,7 @@
 """`pgservice train`: a real run into the embedded MLflow store, and the model round trip."""
 
 import json
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -107,6 +108,10 @@ def test_logged_models_load_and_play_a_batch(trained):
     run = MlflowClient(uri).get_run(out["repetitions"][0]["mlflow_run_id"])
     actor = mlflow.pytorch.load_model(run.data.tags["model_uri.actor"])
     critic = mlflow.pytorch.load_model(run.data.tags["model_uri.critic"])
+    for key in ("model_uri.actor", "model_uri.critic"):  # torch.export programs, not pickles
+        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=run.data.tags[key]))
+        files = {f.name for f in (local / "data").iterdir()}
+        assert files == {"model.pt2"}, files
     envs = gym.make_vec("CartPole-v1", num_envs=16)
     obs, _ = envs.reset(seed=0)
     total = np.zeros(16)
