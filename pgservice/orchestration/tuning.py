@@ -751,12 +751,10 @@ def _drop_superseded(client, spec: SweepSpec, trial_ids: set[str], entries: list
                               max_results=50000)
     names = spec.param_names()
     trained = [tuple(_same(e["params"].get(n)) for n in names) for e in entries if e["status"] == "TERMINATED"]
-    stale = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"
-             and r.data.tags.get("trial_id") not in trial_ids
-             and tuple(_same(r.data.params.get(n)) for n in names) in trained}  # its set was trained again
-    stale.discard(None)
-    orphaned = {r.data.tags.get("trial_id") for r in runs if r.data.tags.get("pgservice.kind") == "trial"
-                and r.data.tags.get("trial_id") not in trial_ids} - stale - {None}
+    unknown = {r.data.tags["trial_id"]: tuple(_same(r.data.params.get(n)) for n in names) for r in runs
+               if r.data.tags.get("pgservice.kind") == "trial" and r.data.tags.get("trial_id") not in trial_ids | {None}}
+    stale = {t for t, point in unknown.items() if point in trained}  # its set was trained again
+    orphaned = set(unknown) - stale
     for run in runs:
         if run.data.tags.get("trial_id") in stale:
             client.set_tag(run.info.run_id, "pgservice.superseded", "a resumed sweep trained this set again")

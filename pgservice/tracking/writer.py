@@ -16,10 +16,10 @@ waits in the queue, so an MLflow server that restarts within the window loses no
 Retried writes are idempotent: metrics are re-sent with their original timestamps (MLflow
 drops exact duplicates), tags and artifacts overwrite, and a run is created once (a token
 tag is looked up before creating it again, and a run created on a retry looks again when it
-ends and deletes a late-committed twin, tag `pgservice.duplicate_of`). A write that fails for good (permanent error, or
-the window passed) makes the writer *failed*: it writes nothing more (later writes would
-leave gaps), barrier() and close() raise TrackingError naming the first failure, and only
-`end` (marking runs FAILED/KILLED) is still tried, once.
+ends and deletes a late-committed twin, tag `pgservice.duplicate_of`). A write that fails
+for good (permanent error, or the window passed) makes the writer *failed*: it writes
+nothing more (later writes would leave gaps), barrier() and close() raise TrackingError
+naming the first failure, and only `end` (marking runs FAILED/KILLED) is still tried, once.
 """
 
 from __future__ import annotations
