@@ -15,7 +15,9 @@ from typing import Any, Optional
 import typer
 from rich.console import Console
 
-from pgservice.engine.config import ConfigError, build_config, train_values_from_file
+from pgservice.config_flags import config_values, field_help, with_config_flags
+from pgservice.engine.config import ALGOS, ConfigError, build_config, train_values_from_file
+from pgservice.paths import config_file, default_space_file, output_file, writable_dir
 
 app = typer.Typer(
     add_completion=False,
@@ -24,8 +26,6 @@ app = typer.Typer(
     rich_markup_mode=None,  # help texts show defaults in [brackets]: not markup
     help="Experiment orchestration for policy-gradient RL on Gymnasium (REINFORCE, actor-critic).",
 )
-
-ALGOS = ("reinforce", "actor-critic")
 
 try:  # typer >= 0.20 vendors click; older versions use the click package
     from typer._click import exceptions as click_exceptions
@@ -42,78 +42,30 @@ def _fail(message: str) -> None:
     raise ConfigError(message)
 
 
-def check_output_path(path: Optional[Path]) -> Optional[Path]:
-    """An --output file must be writable before any work starts."""
-    if path is None:
-        return None
-    path = path.expanduser().resolve()
-    parent = path.parent
-    if path.is_dir():
-        _fail(f"output: {path} is a directory")
-    if not parent.exists():
-        _fail(f"output: directory {parent} does not exist")
-    existed = path.exists()
-    try:  # a real open: permission bits alone say nothing for root or a read-only mount
-        with open(path, "a"):
-            pass
-    except OSError as err:
-        _fail(f"output: {path} is not writable ({err.strerror})")
-    if not existed:
-        path.unlink(missing_ok=True)
-    return path
-
-
-def writable_dir(path: Path, flag: str) -> None:
-    """A directory the command will write to: created if missing, and writable."""
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        _fail(f"{flag}: cannot create {path} ({err.strerror})")
-    if not os.access(path, os.W_OK):
-        _fail(f"{flag}: {path} is not writable")
-
-
-def merged_config(config_file: Optional[Path], flags: dict[str, Any]):
+def merged_config(path: Optional[Path], flags: dict[str, Any]):
     """defaults < YAML file < flags given on the command line."""
     values: dict[str, Any] = {}
-    if config_file is not None:
-        values.update(train_values_from_file(config_file))
+    if path is not None:
+        values.update(train_values_from_file(path))
     values.update({k: v for k, v in flags.items() if v is not None})
-    source = str(config_file) if config_file is not None else "config"
+    source = str(path) if path is not None else "config"
     return build_config(values, source=source)
 
 
 @app.command()
+@with_config_flags
 def train(
-    algo: Optional[str] = typer.Option(None, help="reinforce or actor-critic"),
-    bootstrap: Optional[bool] = typer.Option(None, "--bootstrap/--no-bootstrap", help="actor-critic: n-step bootstrapping"),
-    baseline: Optional[bool] = typer.Option(None, "--baseline/--no-baseline", help="actor-critic: baseline subtraction"),
-    sigma: Optional[float] = typer.Option(None, help="exploration noise std (default: the report's set)"),
-    gamma: Optional[float] = typer.Option(None, help="discount factor"),
-    update_every: Optional[int] = typer.Option(None, "--update-every", help="f: trajectories per update"),
-    depth: Optional[int] = typer.Option(None, help="n: bootstrap depth (actor-critic)"),
-    budget: Optional[int] = typer.Option(None, help="training trajectories per repetition [10000]"),
-    repetitions: Optional[int] = typer.Option(None, help="repetitions trained together [5]"),
-    seed: Optional[int] = typer.Option(None, help="seed of the first repetition [0]"),
-    env: Optional[str] = typer.Option(None, help="Gymnasium id [CartPole-v1]"),
-    validation_episodes: Optional[int] = typer.Option(None, "--validation-episodes", help="episodes per validation [1000]"),
     config: Optional[Path] = typer.Option(None, "--config", help="YAML file (e.g. tune_configs/reinforce.yaml); flags override it"),
     output: Optional[Path] = typer.Option(None, help="write the summary JSON here"),
     tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
     experiment: str = typer.Option("pgservice-train", help="MLflow experiment name"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live progress display"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic as MLflow models"),
+    **values: Any,
 ) -> None:
     """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
-    if algo is not None and algo not in ALGOS:
-        _fail(f"--algo: {algo!r} is not one of {', '.join(ALGOS)}")
-    flags = dict(
-        algo=algo, bootstrap=bootstrap, baseline=baseline, sigma=sigma, gamma=gamma,
-        update_every=update_every, depth=depth, budget=budget, repetitions=repetitions,
-        seed=seed, env=env, validation_episodes=validation_episodes,
-    )
-    cfg = merged_config(config, flags)
-    output = check_output_path(output)
+    cfg = merged_config(config, config_values(values))
+    output = output_file(output)
 
     from pgservice.engine.envs import describe_env
     from pgservice.tracking.store import check_reachable, resolve_tracking_uri
@@ -122,7 +74,7 @@ def train(
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
 
-    from pgservice.runner import run_set
+    from pgservice.orchestration.run_set import run_set
 
     console = Console()
     summary = run_set(cfg, uri, experiment, env_info=env_info, progress=progress, log_models=log_models,
@@ -139,8 +91,8 @@ def tune(
     space: Optional[Path] = typer.Option(None, "--space", help="search-space YAML [tune_configs/<algo>.yaml]"),
     num_samples: int = typer.Option(10, "--num-samples", help="hyperparameter sets to try"),
     repetitions: int = typer.Option(5, help="repetitions per set"),
-    budget: Optional[int] = typer.Option(None, help="training trajectories per repetition [10000]"),
-    validation_episodes: Optional[int] = typer.Option(None, "--validation-episodes", help="episodes per validation [1000]"),
+    budget: Optional[int] = typer.Option(None, help=field_help("budget")),
+    validation_episodes: Optional[int] = typer.Option(None, "--validation-episodes", help=field_help("validation_episodes")),
     seed: int = typer.Option(0, help="seeds the search and the repetitions (seed .. seed+repetitions-1)"),
     max_concurrent: Optional[int] = typer.Option(None, "--max-concurrent", help="trials at once [cluster CPUs]"),
     name: Optional[str] = typer.Option(None, help="sweep name (Tune's experiment dir) [<algo>-<search>-<time>]"),
@@ -165,63 +117,46 @@ def tune(
     import datetime
 
     from pgservice.engine.envs import describe_env
-    from pgservice.orchestration.space import load_space
+    from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
+    from pgservice.orchestration.search import check_search
+    from pgservice.orchestration.space import load_space, point_to_config
+    from pgservice.orchestration.spec import SweepSpec
+    from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
     if algo not in ALGOS:
         _fail(f"--algo: {algo!r} is not one of {', '.join(ALGOS)}")
-    if search not in ("random", "optuna"):
-        _fail(f"--search: {search!r} is not one of random, optuna")
-    if num_samples < 1:
-        _fail(f"--num-samples: must be at least 1 (got {num_samples})")
-    if repetitions < 1:
-        _fail(f"--repetitions: must be at least 1 (got {repetitions})")
-    if confirm < 0:
-        _fail(f"--confirm: must be >= 0 (got {confirm})")
-    if max_concurrent is not None and max_concurrent < 1:
-        _fail(f"--max-concurrent: must be at least 1 (got {max_concurrent})")
-    if max_failures < 0:
-        _fail(f"--max-failures: must be >= 0 (got {max_failures})")
-    if tracking_retry_seconds is not None and not tracking_retry_seconds >= 0:
-        _fail(f"--tracking-retry-seconds: must be >= 0 (got {tracking_retry_seconds})")
-    if checkpoint_seconds is not None and not checkpoint_seconds >= 0:
-        _fail(f"--checkpoint-seconds: must be >= 0 (got {checkpoint_seconds})")
-    output = check_output_path(output)
+    check_search(search)
+    for flag, value, low in (("--num-samples", num_samples, 1), ("--repetitions", repetitions, 1),
+                             ("--confirm", confirm, 0), ("--max-concurrent", max_concurrent, 1),
+                             ("--max-failures", max_failures, 0), ("--tracking-retry-seconds", tracking_retry_seconds, 0),
+                             ("--checkpoint-seconds", checkpoint_seconds, 0)):
+        if value is not None and not value >= low:
+            _fail(f"{flag}: must be {'at least 1' if low else '>= 0'} (got {value})")
+    output = output_file(output)
     storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
     # Given on the command line: for a new sweep, or again for a resumed one (else SweepSpec's
     # defaults, or what the sweep started with).
     trial_settings = {k: v for k, v in {"tracking_retry_seconds": tracking_retry_seconds,
                                         "checkpoint_seconds": checkpoint_seconds}.items() if v is not None}
 
-    from pgservice.orchestration import tuning
-
     if resume is not None:
-        spec_file = storage / resume / tuning.SWEEP_FILE
-        if not spec_file.exists():
-            _fail(f"--resume: no sweep named {resume!r} in {storage}")
-        try:
-            fields = json.loads(spec_file.read_text())
-            # Resume where the sweep was found (a sweep directory may have been moved).
-            # Trial-side settings given again on the command line apply to the resumed trials
-            # (--max-failures is Tune's, fixed when the sweep started).
-            spec = tuning.SweepSpec(**{**fields, "storage": str(storage), **trial_settings})
-        except (ValueError, TypeError) as err:
-            _fail(f"--resume: {spec_file} is corrupt ({type(err).__name__})")
+        # Trial-side settings given again apply to the resumed trials (--max-failures is
+        # Tune's, fixed when the sweep started).
+        spec = SweepSpec.load(storage, resume, **trial_settings)
         check_reachable(spec.tracking_uri)
-        tuning.check_ray_address(address)
-        tuning.init_ray(address)
+        check_ray_address(address)
+        init_ray(address)
     else:
-        file = space or _default_space_file(algo)
+        file = space or default_space_file(algo)
         sp = load_space(file, algo)
         overrides = {k: v for k, v in {"budget": budget, "validation_episodes": validation_episodes}.items() if v is not None}
-        from pgservice.orchestration.space import point_to_config
-
         first = {d.name: d.values[0] for d in sp.dimensions}
         cfg = point_to_config(sp, first, {**overrides, "repetitions": repetitions, "seed": seed})
         describe_env(cfg.env)
         uri = resolve_tracking_uri(tracking_uri)
         check_reachable(uri)
-        tuning.check_ray_address(address)
+        check_ray_address(address)
         writable_dir(storage, "--storage")
         sweep_name = name or f"{algo}-{search}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
         if (storage / sweep_name).exists():
@@ -231,17 +166,13 @@ def tune(
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
                       log_models=log_models, max_failures=max_failures, max_concurrent=max_concurrent,
                       command=" ".join(sys.argv), **trial_settings)
-        if os.environ.get("PGSERVICE_FAULT"):  # fault injection for the reliability tests
-            fields["extra"] = {"fault": os.environ["PGSERVICE_FAULT"]}
-        tuning.init_ray(address)  # join (or start) Ray before anything is written to MLflow
-        fields["sweep_run_id"] = tuning.create_sweep_run(fields, sp.describe(), sp.fixed)
-        spec = tuning.SweepSpec(**fields)
+        spec = open_study(fields, sp.describe(), sp.fixed, address)
 
     console = Console()
     console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
                   f"state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at {spec.tracking_uri}")
-    tuning.run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
-                     console=console, output=output)
+    run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
+              console=console, output=output)
     if output is not None:
         console.print(f"sweep table written to {output}")
 
@@ -250,7 +181,7 @@ def tune(
 def reproduce_ablation(
     config: Optional[Path] = typer.Option(None, "--config", help="ablation YAML [tune_configs/ablation.yaml]"),
     repetitions: Optional[int] = typer.Option(None, help="repetitions per variant [the file's, 20]"),
-    budget: Optional[int] = typer.Option(None, help="training trajectories per repetition [10000]"),
+    budget: Optional[int] = typer.Option(None, help=field_help("budget")),
     seed: int = typer.Option(0, help="seed of the first repetition"),
     tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
     experiment: str = typer.Option("pgservice-ablation", help="MLflow experiment"),
@@ -266,11 +197,13 @@ def reproduce_ablation(
     import datetime
 
     from pgservice.engine.envs import describe_env
-    from pgservice.orchestration import tuning
     from pgservice.orchestration.ablation import load_ablation
+    from pgservice.orchestration.ray_cluster import check_ray_address
+    from pgservice.orchestration.sweep import open_study, run_sweep
+    from pgservice.tracking.schema import Kind
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
-    file = config or _repo_file("ablation.yaml")
+    file = config or config_file("ablation.yaml")
     plan = load_ablation(file)
     reps = repetitions if repetitions is not None else plan.repetitions
     if reps < 1:
@@ -281,7 +214,7 @@ def reproduce_ablation(
     describe_env(cfg.env)
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
-    tuning.check_ray_address(address)
+    check_ray_address(address)
     storage = (storage or embedded_root().parent / "tune_results").expanduser().resolve()
     out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
     writable_dir(storage, "--storage")
@@ -292,15 +225,13 @@ def reproduce_ablation(
     fields = dict(name=ablation_name, algo="ablation", space_file=str(Path(file).resolve()), search="random",
                   num_samples=1, seed=seed, repetitions=reps, overrides=overrides, tracking_uri=uri,
                   experiment=experiment, storage=str(storage), log_models=log_models, max_concurrent=max_concurrent,
-                  command=" ".join(sys.argv), kind="ablation")
-    tuning.init_ray(address)
-    fields["sweep_run_id"] = tuning.create_sweep_run(fields, plan.variants, plan.fixed)
-    spec = tuning.SweepSpec(**fields)
+                  command=" ".join(sys.argv), study=Kind.ABLATION)
+    spec = open_study(fields, plan.variants, plan.fixed, address)
     console = Console()
     console.print(f"ablation {spec.name!r}: {len(plan.variants)} variants x {reps} repetitions, "
                   f"MLflow run {spec.sweep_run_id} at {uri}")
-    tuning.run_sweep(spec, address=address, resume=False, progress=progress, console=console,
-                     output=out_dir / "ablation_trials.json")
+    run_sweep(spec, address=address, resume=False, progress=progress, console=console,
+              output=out_dir / "ablation_trials.json")
     from pgservice.reporting.report import build_report
 
     result = build_report(uri, experiment, out_dir, run_id=spec.sweep_run_id)
@@ -331,23 +262,6 @@ def _print_report(console, result) -> None:
     console.print(f"report written to {result['dir']}/report.md ({result['json']}, {len(result['files'])} figures)")
     for claim in result["data"].get("claims", []):
         console.print(f"- {claim['words']}")
-
-
-def _repo_file(name: str, flag: str = "--config") -> Path:
-    """A tune_configs file: ./tune_configs, then $PGSERVICE_CONFIGS (the image sets it), then
-    the directory beside the package (a source checkout)."""
-    places = [Path.cwd() / "tune_configs"]
-    if os.environ.get("PGSERVICE_CONFIGS"):
-        places.append(Path(os.environ["PGSERVICE_CONFIGS"]))
-    places.append(Path(__file__).resolve().parents[1] / "tune_configs")
-    for c in places:
-        if (c / name).exists():
-            return c / name
-    raise ConfigError(f"{flag}: no {name} in {', '.join(str(c) for c in places)}; pass {flag} FILE")
-
-
-def _default_space_file(algo: str) -> Path:
-    return _repo_file("reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml", flag="--space")
 
 
 def main() -> None:

@@ -1,4 +1,5 @@
-"""Strict JSON for outputs: NaN and inf become null (json.dumps would write NaN)."""
+"""Plain Python values for outputs: numpy scalars to numbers, and strict JSON (NaN and inf become
+null, where json.dumps would write NaN)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,13 @@ from typing import Any
 import numpy as np
 
 
+def plain(value: Any) -> Any:
+    """A numpy scalar (from a sampler, a metric) as the Python number it holds; others unchanged."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def json_safe(obj: Any) -> Any:
-    if isinstance(obj, np.generic):
-        obj = obj.item()
+    obj = plain(obj)
     if isinstance(obj, float):
         return obj if math.isfinite(obj) else None
     if isinstance(obj, dict):

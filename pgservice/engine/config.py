@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 Algo = Literal["reinforce", "actor-critic"]
+ALGOS: tuple[str, ...] = get_args(Algo)
 
 # The sets the report selected (SPEC.md, "Hyperparameter search"). The report prints
 # sigma = 0.6571 for REINFORCE, outside its own range; 0.0671 is the grid value we read.
@@ -32,7 +33,7 @@ class TrainConfig(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    algo: Algo = Field("reinforce", description="reinforce or actor-critic")
+    algo: Algo = Field("reinforce", description="the algorithm")
     bootstrap: bool = Field(True, description="actor-critic: n-step bootstrapped targets")
     baseline: bool = Field(True, description="actor-critic: subtract V(s_t) from the target")
     sigma: float | None = Field(None, ge=0.0, description="exploration noise std on probabilities")
@@ -150,7 +151,8 @@ def load_yaml(path: Path, fields: set[str] | None = None) -> dict[str, Any]:
     return data
 
 
-TUNE_FILE_KEYS = {"algo", "fixed", "selected", "space", "search"}
+# The top-level fields of a tune_configs search-space file (orchestration/space.py reads `space`).
+SPACE_FILE_KEYS = frozenset({"algo", "fixed", "selected", "space", "search"})
 
 
 def train_values_from_file(path: Path) -> dict[str, Any]:
@@ -160,9 +162,9 @@ def train_values_from_file(path: Path) -> dict[str, Any]:
     then `fixed`, then `selected` (the report's chosen set); `space` is for sweeps.
     """
     data = load_yaml(path)
-    if not TUNE_FILE_KEYS.intersection(data) - {"algo"}:
+    if not SPACE_FILE_KEYS.intersection(data) - {"algo"}:
         return data
-    load_yaml(path, TUNE_FILE_KEYS)  # a tune_configs file: only its own top-level fields
+    load_yaml(path, SPACE_FILE_KEYS)  # a tune_configs file: only its own top-level fields
     values: dict[str, Any] = {}
     if "algo" in data:
         values["algo"] = data["algo"]

@@ -127,9 +127,6 @@ class Lifecycle:
         self.episodes_at_last_validation = self.episodes
         return Decision.TRAIN
 
-    def fail(self, reason: str) -> None:
-        self._fail(reason)
-
     def _fail(self, reason: str) -> Decision:
         self.state = State.FAILED
         self.reason = reason

@@ -1,4 +1,4 @@
-"""Process tuning for the trainer: thread counts, and memory for large short-lived tensors.
+"""Memory for the trainer's large short-lived tensors: freed blocks kept for the next update.
 
 An update allocates activations of tens of MB and frees them again. glibc serves such
 blocks with mmap and returns them to the kernel on free, so every update page-faults its
@@ -32,21 +32,3 @@ def keep_freed_memory() -> bool:
         return False
     _done = ok
     return ok
-
-
-_blas_limit = None
-
-
-def limit_threads(threads: int) -> None:
-    """torch intra-op threads and numpy's BLAS threads, for this process.
-
-    The rollout's matrices are tiny; with OpenBLAS's default of one thread per core every
-    batched matmul pays a thread hand-off: limiting BLAS to one thread made an actor-critic
-    run 23% faster here (40.7 -> 31.5 s, benchmarks/RESULTS.md).
-    """
-    global _blas_limit
-    import torch
-    from threadpoolctl import threadpool_limits
-
-    torch.set_num_threads(threads)
-    _blas_limit = threadpool_limits(limits=threads, user_api="blas")

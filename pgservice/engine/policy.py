@@ -53,10 +53,6 @@ class BatchedMLP:
                 x = torch.relu(x)
         return x
 
-    def forward_numpy(self, x: np.ndarray, rows: slice = slice(None)) -> np.ndarray:
-        """The same forward pass without autograd, in numpy: x [R', B, in] -> [R', B, out]."""
-        return self.numpy_policy(rows).logits(x)
-
     def numpy_policy(self, rows: slice = slice(None)) -> NumpyPolicy:
         """The networks of `rows` as of this moment, for one rollout (numpy, no autograd)."""
         return NumpyPolicy([a[rows] for a in self._np])

@@ -7,7 +7,7 @@ ended (including Gymnasium's autoreset step) are masked out and never reach the 
 The loop runs once per vector-env step, so it is written for small batches: every array it
 touches per step is preallocated and written in place, random numbers are drawn DRAW_CHUNK
 steps at a time, and two-action envs (CartPole) take a path that needs only the logit gap
-l1 - l0 (policy.NumpyPolicy.gap, sampled by _TwoActionSampler). benchmarks/RESULTS.md has
+l1 - l0 (policy.NumpyPolicy.gap, sampled by TwoActionSampler). benchmarks/RESULTS.md has
 the per-step costs.
 """
 
@@ -80,7 +80,7 @@ def two_action_actions(
     return (uniform * total >= w0).astype(np.int64)
 
 
-class _TwoActionSampler:
+class TwoActionSampler:
     """two_action_actions for one rollout's shape [R, N], as one comparison per step.
 
     For fixed draws (g0, g1, u) and weights that cannot both clip (1 + g0 + g1 > 0), the
@@ -188,7 +188,7 @@ def play(
     if greedy:
         sampler = None
     elif two:
-        sampler = _TwoActionSampler(rng, shape, sig)
+        sampler = TwoActionSampler(rng, shape, sig)
     else:
         sampler = _GeneralSampler(rng, shape, n_actions, sig)
 

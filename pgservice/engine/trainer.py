@@ -25,33 +25,12 @@ from pgservice.engine.config import TrainConfig
 from pgservice.engine.envs import EnvInfo, VectorEnvPool, describe_env
 from pgservice.engine.lifecycle import Decision, Lifecycle, Protocol, State
 from pgservice.engine.losses import actor_loss, critic_loss, log_probs
-from pgservice.engine.memory import keep_freed_memory, limit_threads
+from pgservice.engine.memory import keep_freed_memory
 from pgservice.engine.policy import BatchedMLP
+from pgservice.engine.results import RepetitionResult
 from pgservice.engine.returns import actor_weights_and_critic_targets
 from pgservice.engine.rollout import Rollout, play
-
-
-@dataclass
-class RepetitionResult:
-    index: int
-    seed: int
-    status: str  # "solved" | "failed"
-    reason: str | None
-    train_episodes: int
-    validations: list[float]
-    criterion_episodes: int | None
-    wall_seconds: float
-
-    def as_dict(self) -> dict[str, Any]:
-        return {
-            "seed": self.seed,
-            "status": self.status,
-            "reason": self.reason,
-            "train_episodes": self.train_episodes,
-            "validations": self.validations,
-            "criterion_episodes": self.criterion_episodes,
-            "wall_seconds": self.wall_seconds,
-        }
+from pgservice.engine.threads import limit_threads
 
 
 @dataclass
@@ -214,10 +193,6 @@ class Trainer:
 
     def ordered_results(self) -> list[RepetitionResult]:
         return [self.results[i] for i in sorted(self.results)]
-
-    @property
-    def finished(self) -> bool:
-        return not self.active
 
     def step(self) -> bool:
         """One update of every active repetition. Returns False when all have finished."""

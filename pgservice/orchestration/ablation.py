@@ -12,7 +12,7 @@ from typing import Any
 
 from pgservice.engine.config import ConfigError, TrainConfig, build_config, load_yaml
 
-FILE_KEYS = {"repetitions", "fixed", "variants"}
+PLAN_FILE_KEYS = frozenset({"repetitions", "fixed", "variants"})
 
 
 @dataclass
@@ -29,7 +29,7 @@ class AblationPlan:
 
 
 def load_ablation(path: Path) -> AblationPlan:
-    data = load_yaml(path, FILE_KEYS)
+    data = load_yaml(path, PLAN_FILE_KEYS)
     src = str(path)
     variants = data.get("variants")
     if not isinstance(variants, dict) or not variants:

@@ -7,7 +7,7 @@ Each entry names a TrainConfig field and one distribution:
     sigma: {loguniform: [0.03, 0.15]}         # continuous, log-uniform
     depth: {randint: [50, 151]}               # integers in [low, high)
 
-This module knows nothing of Ray; tuning.py turns a SearchSpace into Ray Tune's samplers,
+This module knows nothing of Ray; search.py turns a SearchSpace into Ray Tune's samplers,
 and `point_to_config` is the one function that turns a sampled point into a TrainConfig,
 used both when searching and when replaying a trial (--confirm).
 """
@@ -20,16 +20,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import ConfigError, TrainConfig, build_config, load_yaml
+from pgservice.engine.config import ALGOS, SPACE_FILE_KEYS, ConfigError, TrainConfig, build_config, load_yaml
+from pgservice.strict_json import plain
 
-KINDS = ("grid", "uniform", "loguniform", "randint")
-FILE_KEYS = {"algo", "fixed", "selected", "space", "search"}
+DISTRIBUTIONS = ("grid", "uniform", "loguniform", "randint")
 
 
 @dataclass(frozen=True)
 class Dimension:
     name: str
-    kind: str
+    distribution: str  # one of DISTRIBUTIONS
     values: tuple  # grid: the values; others: (low, high)
 
 
@@ -42,19 +42,19 @@ class SearchSpace:
     source: str = "space"
 
     def describe(self) -> dict[str, Any]:
-        return {d.name: {d.kind: list(d.values)} for d in self.dimensions}
+        return {d.name: {d.distribution: list(d.values)} for d in self.dimensions}
 
 
 def load_space(path: Path, algo: str | None = None) -> SearchSpace:
     """Read and validate a tune_configs file; every problem is one ConfigError line."""
-    data = load_yaml(path, FILE_KEYS)
+    data = load_yaml(path, SPACE_FILE_KEYS)
     src = str(path)
     file_algo = data.get("algo")
     if algo is not None and file_algo is not None and file_algo != algo:
         raise ConfigError(f"{src}: algo is {file_algo!r} but --algo is {algo!r}")
     algo = algo or file_algo
-    if algo not in ("reinforce", "actor-critic"):
-        raise ConfigError(f"{src}: algo must be reinforce or actor-critic (got {algo!r})")
+    if algo not in ALGOS:
+        raise ConfigError(f"{src}: algo must be {' or '.join(ALGOS)} (got {algo!r})")
     fixed = data.get("fixed") or {}
     selected = data.get("selected") or {}
     raw = data.get("space")
@@ -72,27 +72,27 @@ def load_space(path: Path, algo: str | None = None) -> SearchSpace:
         if name in ("algo", "seed", "repetitions"):
             raise ConfigError(f"{where}: cannot be searched")
         if not isinstance(spec, dict) or len(spec) != 1:
-            raise ConfigError(f"{where}: expected one of {{{', '.join(k + ': ...' for k in KINDS)}}}")
-        kind, values = next(iter(spec.items()))
-        if kind not in KINDS:
-            raise ConfigError(f"{where}: unknown distribution {kind!r} (use {', '.join(KINDS)})")
+            raise ConfigError(f"{where}: expected one of {{{', '.join(k + ': ...' for k in DISTRIBUTIONS)}}}")
+        distribution, values = next(iter(spec.items()))
+        if distribution not in DISTRIBUTIONS:
+            raise ConfigError(f"{where}: unknown distribution {distribution!r} (use {', '.join(DISTRIBUTIONS)})")
         if not isinstance(values, list) or not values:
-            raise ConfigError(f"{where}: {kind} needs a non-empty list")
-        if kind != "grid":
+            raise ConfigError(f"{where}: {distribution} needs a non-empty list")
+        if distribution != "grid":
             if len(values) != 2 or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in values):
-                raise ConfigError(f"{where}: {kind} needs [low, high]")
+                raise ConfigError(f"{where}: {distribution} needs [low, high]")
             if not values[0] < values[1]:
                 raise ConfigError(f"{where}: low must be below high (got {values})")
-            if kind == "loguniform" and values[0] <= 0:
+            if distribution == "loguniform" and values[0] <= 0:
                 raise ConfigError(f"{where}: loguniform needs low > 0")
-            probe = [values[0], values[1] - (1 if kind == "randint" else 0)]
+            probe = [values[0], values[1] - (1 if distribution == "randint" else 0)]
         else:
             probe = values
         for v in probe:  # every value must make a valid config
             build_config({"algo": algo, **fixed, **selected, name: v}, source=where)
-        dims.append(Dimension(name, kind, tuple(values)))
+        dims.append(Dimension(name, distribution, tuple(values)))
     build_config({"algo": algo, **fixed}, source=f"{src}: fixed")
-    _probe_grid_points(src, algo, {**fixed, **selected}, [d for d in dims if d.kind == "grid"])
+    _probe_grid_points(src, algo, {**fixed, **selected}, [d for d in dims if d.distribution == "grid"])
     return SearchSpace(algo=algo, fixed=dict(fixed), dimensions=dims, selected=dict(selected), source=src)
 
 
@@ -113,12 +113,6 @@ def _probe_grid_points(src: str, algo: str, base: dict[str, Any], grids: list[Di
 
 def point_to_config(space: SearchSpace, point: dict[str, Any], overrides: dict[str, Any] | None = None) -> TrainConfig:
     """The TrainConfig of one sampled point: algo, then fixed, then the point, then overrides."""
-    values = {"algo": space.algo, **space.fixed, **{k: _plain(v) for k, v in point.items()}, **(overrides or {})}
+    values = {"algo": space.algo, **space.fixed, **{k: plain(v) for k, v in point.items()}, **(overrides or {})}
     return build_config(values, source="trial")
 
-
-def _plain(v: Any) -> Any:
-    """numpy scalars from samplers -> Python numbers (pydantic and JSON want plain types)."""
-    if hasattr(v, "item"):
-        return v.item()
-    return v

@@ -1,4 +1,4 @@
-"""Where runs go: the embedded default store and checks that a tracking URI answers."""
+"""Where runs go: the embedded default store, checks that a tracking URI answers, experiments."""
 
 from __future__ import annotations
 
@@ -76,3 +76,22 @@ def check_reachable(tracking_uri: str, timeout: float = 5.0) -> None:
         raise ConfigError(
             f"tracking-uri: MLflow server {tracking_uri} answered HTTP {response.status_code} on /health"
         )
+
+
+def ensure_experiment(tracking_uri: str, name: str) -> str:
+    """The experiment's id, created (with artifacts under mlruns/ for sqlite) if missing."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri)
+    exp = client.get_experiment_by_name(name)
+    if exp is not None:
+        if exp.lifecycle_stage == "deleted":
+            client.restore_experiment(exp.experiment_id)
+        return exp.experiment_id
+    try:
+        return client.create_experiment(name, artifact_location=artifact_location_for(tracking_uri, name))
+    except Exception:  # noqa: BLE001 - another process may have created it meanwhile
+        exp = client.get_experiment_by_name(name)
+        if exp is None:
+            raise
+        return exp.experiment_id

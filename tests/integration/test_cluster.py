@@ -142,7 +142,7 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
 LOCAL_AUTH = """
 import os, subprocess, sys
 import ray
-from pgservice.orchestration.tuning import init_ray
+from pgservice.orchestration.ray_cluster import init_ray
 init_ray(None)  # the local Ray of `pgservice tune` without --address
 gcs = ray._private.worker.global_worker.node.gcs_address
 join = "import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); print('JOINED')"

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from pgservice.engine.config import ConfigError
-from pgservice.orchestration.tuning import load_trial_state
+from pgservice.orchestration.checkpoints import load_trial_state
 
 
 class _Payload:

@@ -105,7 +105,7 @@ def test_the_image_points_the_cli_at_the_tune_configs_it_copies():
 
 
 def test_cli_finds_tune_configs_through_pgservice_configs(tmp_path, monkeypatch):
-    from pgservice.cli import _repo_file
+    from pgservice.paths import config_file
 
     configs = tmp_path / "configs"
     configs.mkdir()
@@ -114,7 +114,7 @@ def test_cli_finds_tune_configs_through_pgservice_configs(tmp_path, monkeypatch)
     elsewhere.mkdir()
     monkeypatch.chdir(elsewhere)
     monkeypatch.setenv("PGSERVICE_CONFIGS", str(configs))
-    assert _repo_file("reinforce.yaml", "--space") == configs / "reinforce.yaml"
+    assert config_file("reinforce.yaml", "--space") == configs / "reinforce.yaml"
     (elsewhere / "tune_configs").mkdir()
     (elsewhere / "tune_configs" / "reinforce.yaml").write_text("space: {}\n")
-    assert _repo_file("reinforce.yaml", "--space") == elsewhere / "tune_configs" / "reinforce.yaml"  # ./ first
+    assert config_file("reinforce.yaml", "--space") == elsewhere / "tune_configs" / "reinforce.yaml"  # ./ first

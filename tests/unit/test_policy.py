@@ -5,7 +5,7 @@ import pytest
 import torch
 
 from pgservice.engine.policy import BatchedMLP, explore_probabilities, sample_actions, softmax_numpy
-from pgservice.engine.rollout import _TwoActionSampler, two_action_actions
+from pgservice.engine.rollout import TwoActionSampler, two_action_actions
 
 
 def test_numpy_forward_equals_torch_forward_and_exported_module():
@@ -13,7 +13,7 @@ def test_numpy_forward_equals_torch_forward_and_exported_module():
     x = np.random.default_rng(0).standard_normal((3, 7, 4)).astype(np.float32)
     with torch.no_grad():
         ref = net.forward(torch.from_numpy(x)).numpy()
-    np.testing.assert_allclose(net.forward_numpy(x), ref, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(net.numpy_policy().logits(x), ref, rtol=1e-5, atol=1e-6)
     mod = net.module(1, softmax=True)
     with torch.no_grad():
         probs = mod(torch.from_numpy(x[1])).numpy()
@@ -97,7 +97,7 @@ def test_rollout_sampler_takes_the_reference_rules_decisions(sigmas, explicit):
     weights can clip) against two_action_actions on the same draws, step by step."""
     shape = (4, 2500)
     sigma = np.array(sigmas).reshape(-1, 1, 1)
-    sampler = _TwoActionSampler(np.random.default_rng(7), shape, sigma)
+    sampler = TwoActionSampler(np.random.default_rng(7), shape, sigma)
     ref_rng = np.random.default_rng(7)
     noise = ref_rng.standard_normal((64, *shape, 2)) * sigma
     u = ref_rng.random((64, *shape))
@@ -111,7 +111,7 @@ def test_rollout_sampler_takes_the_reference_rules_decisions(sigmas, explicit):
     assert (sampler.explicit is not None) is explicit
     assert differ <= 2  # only where a draw sits within rounding of the threshold
     # the clean policy (no noise), decision by decision: action 1 iff u >= 1 - p1
-    clean = _TwoActionSampler(np.random.default_rng(3), shape, None)
+    clean = TwoActionSampler(np.random.default_rng(3), shape, None)
     clean_u = np.random.default_rng(3).random((64, *shape))
     for i in range(64):
         clean(gaps[i], got)

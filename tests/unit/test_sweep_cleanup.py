@@ -7,8 +7,13 @@ from pathlib import Path
 import pytest
 from mlflow import MlflowClient
 
-from pgservice.orchestration.tuning import ORPHAN_TAG, SweepSpec, _drop_superseded, error_line
-from pgservice.reporting.report import load_study
+from pgservice.orchestration.results import error_line
+from pgservice.orchestration.resume import drop_superseded
+from pgservice.tracking.schema import Tag
+from pgservice.tracking.study_runs import load_study
+from pgservice.tracking.sweep_runs import SweepRuns
+
+ORPHAN_TAG = Tag.ORPHANED
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -31,8 +36,6 @@ def test_unknown_trials_superseded_if_trained_again_else_kept_tagged_and_left_ou
     client = MlflowClient(uri)
     exp_id = client.create_experiment("e", artifact_location=str(tmp_path / "art"))
     sweep = client.create_run(exp_id, run_name="sweep", tags={"pgservice.kind": "sweep"}).info.run_id
-    spec = SweepSpec("s", "reinforce", str(ROOT / "tune_configs" / "reinforce.yaml"), "random", 3, 0, 1, {}, uri,
-                     "e", sweep, str(tmp_path))
     a_set = {"sigma": "0.1", "gamma": "0.99", "update_every": "10"}
     b_set = {"sigma": "0.2", "gamma": "0.999", "update_every": "5"}
     c_set = {"sigma": "0.3", "gamma": "0.9", "update_every": "15"}
@@ -43,7 +46,7 @@ def test_unknown_trials_superseded_if_trained_again_else_kept_tagged_and_left_ou
     entries = [{"trial_id": "A", "params": {k: float(v) for k, v in a_set.items()}, "status": "TERMINATED"},
                {"trial_id": "B2", "params": {k: float(v) for k, v in b_set.items()}, "status": "TERMINATED"}]
 
-    _drop_superseded(client, spec, {"A", "B2"}, entries)
+    drop_superseded(SweepRuns(uri, "e", sweep), ["sigma", "gamma", "update_every"], {"A", "B2"}, entries)
 
     for run_id in redone_old:
         run = client.get_run(run_id)

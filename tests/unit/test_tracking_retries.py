@@ -10,8 +10,12 @@ import pytest
 from mlflow.exceptions import MlflowException, RestException
 
 from pgservice.engine.config import build_config
-from pgservice.tracking.mlflow_runs import MlflowReporter
-from pgservice.tracking.writer import DUPLICATE_TAG, TOKEN_TAG, _Handler, transient
+from pgservice.tracking.ops import CreateRun, EndRun, LogMetrics, RunStore, SetTags
+from pgservice.tracking.reporter import MlflowReporter
+from pgservice.tracking.retry import RetryingApplier, transient
+from pgservice.tracking.schema import Tag
+
+DUPLICATE_TAG, TOKEN_TAG = Tag.DUPLICATE_OF, Tag.CREATE_TOKEN
 
 
 @pytest.mark.parametrize("err,expected", [
@@ -30,45 +34,45 @@ def test_transient_classification(err, expected):
 
 def test_server_down_past_the_window_fails_once_and_writes_nothing_after(tmp_path, monkeypatch):
     monkeypatch.setenv("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")  # as the writer process sets it
-    handler = _Handler("http://127.0.0.1:9", retry_seconds=1.0)  # nothing listens on port 9
-    handler.runs["set"] = "0" * 32
+    handler = RetryingApplier(RunStore("http://127.0.0.1:9"), retry_seconds=1.0)  # nothing listens on port 9
+    handler.store.runs["set"] = "0" * 32
     started = time.monotonic()
-    handler.apply("tags", ("set", {"a": "1"}))
+    handler.apply(SetTags("set", {"a": "1"}))
     assert 1.0 <= time.monotonic() - started < 10
     assert len(handler.errors) == 1 and "did not take writes for 1 s" in handler.errors[0]
     started = time.monotonic()
-    handler.apply("tags", ("set", {"b": "2"}))  # skipped at once: it would leave a gap
+    handler.apply(SetTags("set", {"b": "2"}))  # skipped at once: it would leave a gap
     assert time.monotonic() - started < 0.5 and len(handler.errors) == 1
 
 
 def test_run_creation_is_idempotent_across_retries(tmp_path):
-    handler = _Handler(f"sqlite:///{tmp_path / 'm.db'}")
+    handler = RetryingApplier(RunStore(f"sqlite:///{tmp_path / 'm.db'}"))
+    store = handler.store
     tags = {"pgservice.kind": "trial"}
-    args = ("set", "exp", None, "trial-x", tags, {"sigma": "0.1"})
-    handler.apply("create", args)
-    first = handler.runs["set"]
+    op = CreateRun("set", "exp", None, "trial-x", tags, {"sigma": "0.1"})
+    handler.apply(op)
+    first = store.runs["set"]
     assert TOKEN_TAG in tags  # the token stays in the op's arguments
-    handler.retrying = True  # as if the response to the first attempt had been lost
-    handler.op_create(*args)
-    assert handler.runs["set"] == first
-    exp = handler.client.get_experiment_by_name("exp")
-    assert len(handler.client.search_runs([exp.experiment_id])) == 1
+    store.retrying = True  # as if the response to the first attempt had been lost
+    op.apply(store)
+    assert store.runs["set"] == first
+    exp = store.client.get_experiment_by_name("exp")
+    assert len(store.client.search_runs([exp.experiment_id])) == 1
 
 
 def test_a_late_committed_twin_of_a_retried_creation_is_deleted_when_the_run_ends(tmp_path):
-    handler = _Handler(f"sqlite:///{tmp_path / 'm.db'}")
-    handler.op_create("other", "exp", None, "other", {}, {})  # a run created on a first attempt
+    handler = RunStore(f"sqlite:///{tmp_path / 'm.db'}")
+    CreateRun("other", "exp", None, "other", {}, {}).apply(handler)  # a run created on a first attempt
     tags = {"pgservice.kind": "repetition"}
-    args = ("rep0", "exp", None, "rep-0", tags, {"seed": "1"})
     handler.retrying = True  # the first attempt timed out; nothing carries its token yet
-    handler.op_create(*args)
+    CreateRun("rep0", "exp", None, "rep-0", tags, {"seed": "1"}).apply(handler)
     ours = handler.runs["rep0"]
     exp = handler.client.get_experiment_by_name("exp")
     # Now the server commits the first attempt's request: a second run with the same token.
     twin = handler.client.create_run(exp.experiment_id, run_name="rep-0", tags=dict(tags)).info.run_id
-    handler.op_end("other", "FINISHED")
+    EndRun("other", "FINISHED").apply(handler)
     assert handler.client.get_run(twin).info.lifecycle_stage == "active"  # only rep0's end looks
-    handler.op_end("rep0", "FINISHED")
+    EndRun("rep0", "FINISHED").apply(handler)
     gone = handler.client.get_run(twin)
     assert gone.info.lifecycle_stage == "deleted" and gone.info.status == "KILLED"
     assert gone.data.tags[DUPLICATE_TAG] == ours
@@ -84,7 +88,7 @@ class _Recorder:
     def __init__(self) -> None:
         self.sent: list[tuple] = []
 
-    def send(self, *op) -> None:
+    def send(self, op) -> None:
         self.sent.append(op)
 
     def barrier(self) -> dict:
@@ -96,12 +100,12 @@ def test_restored_reporter_sends_only_steps_past_what_mlflow_holds():
     writer = _Recorder()
     rep = MlflowReporter(writer, config, deferred=True)
     rep.logged_steps = {"rep0": {"train_return": 41, "sigma": 40, "train_episodes": 0}}
-    rep.queued.append(("metrics", "rep0", [("train_return", 1.0, 5, s) for s in range(38, 46)]
-                       + [("sigma", 0.1, 5, 40), ("sigma", 0.1, 5, 50), ("train_episodes", 100.0, 5, 0),
-                          ("validation_mean", 480.0, 5, 1)]))
-    rep.queued.append(("metrics", "rep0", [("train_return", 1.0, 5, 30)]))  # all held: not sent
+    rep.log_metrics("rep0", [("train_return", 1.0, 5, s) for s in range(38, 46)]
+                    + [("sigma", 0.1, 5, 40), ("sigma", 0.1, 5, 50), ("train_episodes", 100.0, 5, 0),
+                       ("validation_mean", 480.0, 5, 1)])
+    rep.log_metrics("rep0", [("train_return", 1.0, 5, 30)])  # all held: not sent
     rep.commit()
-    metrics = [op for op in writer.sent if op[0] == "metrics"]
+    metrics = [op for op in writer.sent if isinstance(op, LogMetrics)]
     assert len(metrics) == 1
-    kept = [(m[0], m[3]) for m in metrics[0][2]]
+    kept = [(m[0], m[3]) for m in metrics[0].metrics]
     assert kept == [("train_return", s) for s in range(42, 46)] + [("sigma", 50), ("validation_mean", 1)]

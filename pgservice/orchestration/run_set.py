@@ -12,9 +12,11 @@ from rich.console import Console
 
 from pgservice.engine.config import TrainConfig
 from pgservice.engine.envs import EnvInfo
-from pgservice.engine.trainer import FanOutReporter, RepetitionResult, Trainer
-from pgservice.progress import LiveProgress, results_table
-from pgservice.tracking.mlflow_runs import MlflowReporter
+from pgservice.engine.results import RepetitionResult
+from pgservice.engine.trainer import FanOutReporter, Trainer
+from pgservice.orchestration.views import LiveProgress, set_results_table
+from pgservice.tracking.reporter import SET, MlflowReporter
+from pgservice.tracking.schema import Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
 
 
@@ -35,7 +37,7 @@ def run_set(
     console = console or Console()
     started = time.perf_counter()
     writer = TrackingWriter(tracking_uri)
-    tracker = MlflowReporter.start(writer, experiment, config, tags={"pgservice.command": command},
+    tracker = MlflowReporter.start(writer, experiment, config, tags={Tag.COMMAND: command},
                                    log_models=log_models)
     live = LiveProgress(config) if progress else None
     reporter = FanOutReporter([tracker] + ([live] if live else []))
@@ -56,7 +58,7 @@ def run_set(
         raise
     train_seconds = time.perf_counter() - started
     rows = [r.as_dict() for r in results]
-    tracker.finish_set(rows, extra_metrics={"wall_seconds": train_seconds})
+    tracker.finish_set(rows, extra_metrics={Metric.WALL_SECONDS: train_seconds})
     waited = time.perf_counter()
     runs = writer.close()
     wait_seconds = time.perf_counter() - waited
@@ -65,12 +67,12 @@ def run_set(
         "config": config.model_dump(mode="json"),
         "wall_seconds": wall,
         "repetitions": repetition_rows(results, runs),
-        "mlflow_parent_run_id": runs.get("set"),
+        "mlflow_parent_run_id": runs.get(SET),
         "tracking_seconds": tracker.seconds + wait_seconds,
     }
-    console.print(results_table(config, results, wall))
+    console.print(set_results_table(config, results, wall))
     console.print(
-        f"MLflow: experiment {experiment!r}, run {runs.get('set')} at {tracking_uri} "
+        f"MLflow: experiment {experiment!r}, run {runs.get(SET)} at {tracking_uri} "
         f"(tracking cost the trainer {tracker.seconds:.2f} s, then {wait_seconds:.2f} s waiting for the writer, "
         f"of {wall:.1f} s)"
     )

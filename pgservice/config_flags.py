@@ -1,0 +1,97 @@
+"""The `train` command's config flags, derived from TrainConfig's fields: one flag per field, its
+type, default and help text taken from the field, so a field added to the config is a flag.
+
+    @app.command()
+    @with_config_flags
+    def train(output: ..., **values): ...        # values: field -> given value or None
+
+A flag left out is None: the YAML file's value, else the field's default, applies.
+"""
+
+from __future__ import annotations
+
+import inspect
+import types
+import typing
+from collections.abc import Callable
+from typing import Any, Optional
+
+import typer
+
+from pgservice.engine.config import SELECTED_SETS, ConfigError, TrainConfig
+
+SELECTED = set().union(*SELECTED_SETS.values())  # fields whose default is the report's selected set
+
+
+def _flag_type(annotation: Any) -> type:
+    """The click-facing type of a field: bool, int, float or str (Literals and tuples as str)."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and args:
+        annotation = args[0]
+    if annotation in (bool, int, float, str):
+        return annotation
+    return str
+
+
+def flag_name(field: str) -> str:
+    return "--" + field.replace("_", "-")
+
+
+def field_help(field: str) -> str:
+    """A config field's help text with its default in brackets (also for other commands' flags)."""
+    return _help(field, TrainConfig.model_fields[field])
+
+
+def _help(field: str, info) -> str:
+    text = info.description or field
+    annotation = info.annotation
+    if typing.get_origin(annotation) is typing.Literal:
+        text += f" ({' | '.join(map(str, typing.get_args(annotation)))})"
+    if typing.get_origin(annotation) is tuple:
+        text += " (comma-separated, e.g. 64,64)"
+    if info.default is None and field in SELECTED:
+        default = "the report's selected set for the algo"
+    elif isinstance(info.default, bool):
+        default = "on" if info.default else "off"
+    elif isinstance(info.default, tuple):
+        default = ",".join(map(str, info.default))
+    else:
+        default = info.default
+    return f"{text} [{default}]"
+
+
+def config_parameters() -> list[inspect.Parameter]:
+    params = []
+    for field, info in TrainConfig.model_fields.items():
+        kind = _flag_type(info.annotation)
+        flag = flag_name(field)
+        decls = [f"{flag}/--no-{flag[2:]}"] if kind is bool else [flag]
+        option = typer.Option(None, *decls, help=_help(field, info), show_default=False)
+        params.append(inspect.Parameter(field, inspect.Parameter.KEYWORD_ONLY, default=option,
+                                        annotation=Optional[kind]))
+    return params
+
+
+def with_config_flags(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Give a command taking **values one option per TrainConfig field (after its own options)."""
+    own = [p for p in inspect.signature(command).parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
+    hints = typing.get_type_hints(command)
+    own = [p.replace(annotation=hints.get(p.name, p.annotation), kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
+    command.__signature__ = inspect.Signature([*config_parameters(), *own])
+    command.__annotations__ = {}
+    return command
+
+
+def config_values(values: dict[str, Any]) -> dict[str, Any]:
+    """The config fields given on the command line (None = not given), parsed where a flag is text."""
+    out = {}
+    for field, value in values.items():
+        if field not in TrainConfig.model_fields or value is None:
+            continue
+        if typing.get_origin(TrainConfig.model_fields[field].annotation) is tuple:
+            try:
+                value = tuple(int(part) for part in str(value).split(",") if part.strip())
+            except ValueError:
+                raise ConfigError(f"{flag_name(field)}: expected comma-separated integers (got {value!r})") from None
+        out[field] = value
+    return out

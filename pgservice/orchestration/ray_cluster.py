@@ -1,0 +1,59 @@
+"""Joining a Ray cluster (`--address`) or starting a local Ray of pgservice's own."""
+
+from __future__ import annotations
+
+import os
+import socket
+from typing import Any
+from urllib.parse import urlparse
+
+from pgservice.engine.config import ConfigError, one_line
+
+
+def check_ray_address(address: str | None) -> None:
+    """Fail fast (one line, exit 2) when a given Ray address does not answer."""
+    if not address or address in ("auto", "local"):
+        return
+    if address.startswith("ray://"):
+        raise ConfigError("address: Ray Client (ray://) is deprecated; give the head's GCS address host:port")
+    parsed = urlparse(address if "://" in address else f"tcp://{address}")
+    try:
+        host, port = parsed.hostname, parsed.port or 6379
+    except ValueError:
+        raise ConfigError(f"address: {address!r} is not host:port") from None
+    if not host:
+        raise ConfigError(f"address: {address!r} is not host:port")
+    try:
+        with socket.create_connection((host, port), timeout=3):
+            pass
+    except OSError as err:
+        raise ConfigError(f"address: Ray cluster at {host}:{port} is unreachable ({err.strerror or err})") from None
+
+
+def init_ray(address: str | None) -> None:
+    import ray
+
+    if ray.is_initialized():
+        return
+    kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
+    if address:
+        host = urlparse(address if "://" in address else f"tcp://{address}").hostname or ""
+        if host.startswith("127.") or host == "localhost":
+            # A cluster on loopback: keep the driver there too (Ray would pick this
+            # machine's other address and not find itself among the nodes).
+            kwargs["_node_ip_address"] = "127.0.0.1"
+        try:
+            ray.init(address=address, **kwargs)
+        except Exception as err:  # noqa: BLE001 - auth, version and connection failures alike
+            raise ConfigError(f"address: cannot join the Ray cluster at {address}: {one_line(err)}") from None
+    else:
+        # address="local": a new Ray of its own, even when a `ray start` cluster runs on this
+        # machine (ray.init() without an address would join that one, and refuse num_cpus).
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
+                 **kwargs)
+
+
+def cluster_cpus() -> int:
+    import ray
+
+    return max(1, int(ray.cluster_resources().get("CPU", 1)))

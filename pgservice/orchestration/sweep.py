@@ -1,0 +1,141 @@
+"""The sweep driver: a study (sweep or ablation) opened, run on Ray Tune, resumed, and closed.
+
+`open_study` joins (or starts) Ray and creates the study's parent run; `run_sweep` builds the
+Tuner (or restores it for `--resume`), runs the trials (orchestration/trial.py) with a live
+view, then makes the study consistent in MLflow: no run left RUNNING, errored trials FAILED,
+superseded trials of a resumed sweep deleted (orchestration/resume.py), the best actor
+registered, `--confirm`, and the final table logged and printed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from pgservice.engine.config import ConfigError, one_line
+from pgservice.orchestration.checkpoints import check_checkpoints
+from pgservice.orchestration.confirm import confirm_winner
+from pgservice.orchestration.fault_injection import fault_from_environment
+from pgservice.orchestration.ray_cluster import cluster_cpus, init_ray
+from pgservice.orchestration.registry import register_best
+from pgservice.orchestration.results import results_csv, sweep_entries, trial_ids_by_path
+from pgservice.orchestration.resume import drop_superseded
+from pgservice.orchestration.search import ray_samplers, search_algorithm, variant_grid
+from pgservice.orchestration.spec import SweepSpec
+from pgservice.orchestration.trial import run_trial
+from pgservice.orchestration.views import LiveTrials, sweep_results_table
+from pgservice.strict_json import json_safe
+from pgservice.tracking.schema import Kind
+from pgservice.tracking.sweep_runs import SweepRuns, create_sweep_run, study_params
+
+
+def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[str, Any],
+               address: str | None) -> SweepSpec:
+    """A new sweep or ablation: Ray joined (or started) first, then its parent run in MLflow."""
+    fields = {**fields, "fault": fault_from_environment()}  # fault injection for the reliability tests
+    init_ray(address)  # join (or start) Ray before anything is written to MLflow
+    fields["sweep_run_id"] = create_sweep_run(
+        fields["tracking_uri"], fields["experiment"], name=fields["name"], study=fields.get("study", Kind.SWEEP),
+        command=fields.get("command", ""), params=study_params(fields, described, fixed))
+    return SweepSpec(**fields)
+
+
+def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: int = 0, progress: bool = True,
+              console=None, output: Path | None = None) -> dict[str, Any]:
+    """Drive one sweep end to end; returns the summary written to --output."""
+    from rich.console import Console
+
+    console = console or Console()
+    names = spec.param_names()
+    runs = SweepRuns(spec.tracking_uri, spec.experiment, spec.sweep_run_id)
+    if not resume:
+        spec.directory.mkdir(parents=True, exist_ok=True)
+        spec.save()
+    started = time.perf_counter()
+    os.environ["RAY_AIR_NEW_OUTPUT"] = "0"  # Tune's own console output off: pgservice shows its view
+    # Frequent trial checkpoints force experiment snapshots (num_to_keep=2), which is what
+    # keeps --resume close to the trials' latest checkpoints; the warning about it is noise.
+    os.environ.setdefault("TUNE_WARN_EXCESSIVE_EXPERIMENT_CHECKPOINT_SYNC_THRESHOLD_S", "0")
+    init_ray(address)
+    live = LiveTrials(names, progress)
+    tuner = _tuner(spec, live, restore=resume)
+    if resume:  # the state checked out: keep settings given again (and a moved storage) for the next resume
+        spec.save()
+    status = "FAILED"
+    try:
+        with live:
+            grid = tuner.fit()
+        status = "FINISHED"
+    except KeyboardInterrupt:
+        status = "KILLED"
+        raise
+    finally:
+        if status != "FINISHED":
+            runs.end_leftovers("KILLED" if status == "KILLED" else "FAILED")
+            runs.end(status)
+    wall = time.perf_counter() - started
+    entries = sweep_entries(grid, names)
+    for entry in entries:  # an errored trial's runs are FAILED, whatever its last attempt managed
+        if entry["status"] == "ERROR" and entry["trial_id"]:
+            runs.end_leftovers("FAILED", trial_id=entry["trial_id"])
+    runs.end_leftovers("KILLED")
+    drop_superseded(runs, names, set(trial_ids_by_path(grid).values()) | {e["trial_id"] for e in entries}, entries)
+    described = spec.plan().variants if spec.is_ablation else spec.space().describe()
+    summary = {"sweep": spec.name, "kind": spec.study, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
+               "space": described, "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
+               "trials": entries}
+    best = next((e for e in entries if e["status"] == "TERMINATED"), None)
+    if best is not None and not spec.is_ablation:
+        space = spec.space()
+        summary["best"] = {"trial_id": best["trial_id"], "params": best["params"], "objective": best["objective"]}
+        registered = register_best(runs, spec, best)
+        if registered:
+            summary["registered_model"] = registered
+        if confirm:
+            summary["confirm"] = confirm_winner(spec, space, best, confirm, console)
+    runs.log_results(results_csv(entries), summary, entries)
+    runs.end("FINISHED")
+    console.print(sweep_results_table(entries, names))
+    summary = json_safe(summary)
+    if output is not None:
+        output.write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
+    from ray import tune
+
+    trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
+    path = str(spec.directory)
+    if restore:
+        try:
+            tuner = tune.Tuner.restore(path, trainable=trainable, resume_unfinished=True, resume_errored=True)
+        except Exception as err:  # noqa: BLE001 - a missing or corrupt experiment state
+            raise ConfigError(f"--resume: Tune's state in {path} cannot be restored ({one_line(err, 200)})") from None
+        check_checkpoints(tuner)
+        return tuner
+    max_concurrent = spec.max_concurrent or cluster_cpus()
+    param_space = variant_grid(list(spec.plan().variants)) if spec.is_ablation else ray_samplers(spec.space())
+    return tune.Tuner(
+        trainable,
+        param_space=param_space,
+        tune_config=tune.TuneConfig(
+            metric="objective",
+            mode="max",
+            num_samples=spec.num_samples,
+            search_alg=search_algorithm(spec.search, spec.seed, max_concurrent),
+            reuse_actors=True,
+        ),
+        run_config=tune.RunConfig(
+            name=spec.name,
+            storage_path=spec.storage,
+            failure_config=tune.FailureConfig(max_failures=spec.max_failures),
+            checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
+            callbacks=[live.callback()],
+            verbose=0,
+        ),
+    )

@@ -1,0 +1,199 @@
+"""The Tune trainable: one hyperparameter set (a trial), all its repetitions in one Trainer.
+
+`run_trial` builds the set's TrainConfig from the sampled point, opens (or, restored from a
+checkpoint, adopts) its MLflow runs, runs the engine's Trainer step by step, and every
+`checkpoint_seconds` commits its MLflow writes, reports the objective to Tune and checkpoints
+(weights, optimisers, sigma, random state, lifecycles, the MLflow run ids). Runs are written
+from inside the trial to the configured tracking URI: sweep run (created by the driver) ->
+trial run -> one run per repetition, exactly as `pgservice train` logs them.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from pgservice.engine.trainer import FanOutReporter, Trainer
+from pgservice.orchestration.checkpoints import CHECKPOINT_FILE, checkpoint_directory, load_trial_state
+from pgservice.orchestration.fault_injection import FaultInjector
+from pgservice.orchestration.results import objective_of
+from pgservice.orchestration.spec import SweepSpec
+from pgservice.tracking.reporter import SET, MlflowReporter, now_ms
+from pgservice.tracking.schema import Kind, Metric, Tag
+from pgservice.tracking.writer import TrackingWriter
+
+_WRITERS: dict[str, TrackingWriter] = {}
+
+
+def shared_writer(tracking_uri: str, retry_seconds: float) -> TrackingWriter:
+    """One tracking writer per worker process and URI, reused by the trials it runs.
+
+    A writer that failed (a write it could not make) is replaced: the retried trial starts
+    from its checkpoint with a fresh one.
+    """
+    writer = _WRITERS.get(tracking_uri)
+    if writer is not None and not writer.usable:
+        writer.kill()
+        writer = None
+    if writer is None:
+        writer = _WRITERS[tracking_uri] = TrackingWriter(tracking_uri, retry_seconds=retry_seconds)
+    return writer
+
+
+class EpisodeCounter:
+    """A Reporter that counts the training episodes, for Tune's intermediate results."""
+
+    def __init__(self, episodes: int = 0) -> None:
+        self.episodes = episodes
+
+    def on_update(self, event) -> None:
+        self.episodes += sum(len(r) for r in event.returns)
+
+    def on_validation(self, event) -> None:
+        pass
+
+    def on_finish(self, event) -> None:
+        pass
+
+
+def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
+    """The Tune trainable: one hyperparameter set, all repetitions in one Trainer."""
+    entered = time.perf_counter()
+    import ray
+    from ray import tune
+
+    sweep = SweepSpec(**spec)
+    checkpoint = tune.get_checkpoint()
+    state = None
+    if checkpoint is not None:
+        with checkpoint.as_directory() as d:
+            state = load_trial_state(Path(d) / CHECKPOINT_FILE)
+    trial = TrialAttempt(sweep, point, tune.get_context().get_trial_id(), ray.get_runtime_context().get_node_id(),
+                         state)
+    try:
+        trial.open()
+        trial.setup_seconds = time.perf_counter() - entered
+        trial.train()
+    except BaseException as err:
+        # Mark the trial's runs FAILED (KILLED when Tune stops the trial); a retry from the
+        # checkpoint adopts them again.
+        stopped = isinstance(err, (StopIteration, KeyboardInterrupt)) or (
+            isinstance(err, SystemExit) and err.code in (0, None))
+        trial.end_runs("KILLED" if stopped else "FAILED")
+        raise
+    finally:
+        if trial.trainer is not None:
+            trial.trainer.pool.close()
+
+
+class TrialAttempt:
+    """One attempt of a trial: opens (or adopts) its MLflow runs, trains, reports, checkpoints."""
+
+    def __init__(self, sweep: SweepSpec, point: dict[str, Any], trial_id: str, node_id: str,
+                 state: dict[str, Any] | None) -> None:
+        self.sweep, self.trial_id, self.node_id, self.state = sweep, trial_id, node_id, state
+        self.config = sweep.config_for(point)
+        self.variant = point.get("variant") if sweep.is_ablation else None
+        self.writer = shared_writer(sweep.tracking_uri, sweep.tracking_retry_seconds)
+        self.outage_base = self.writer.outage_seconds  # before this attempt's first write
+        self.episodes = EpisodeCounter(state.get("episodes", 0) if state else 0)
+        self.tracker: MlflowReporter | None = None
+        self.trainer: Trainer | None = None
+        self.runs: dict[str, str] = dict(state["runs"]) if state else {}
+        self.restores = 0 if state is None else state.get("restores", 0) + 1
+        # Seconds this trial's writes waited for the tracking server, over all its attempts.
+        self.outage_prior = float(state.get("outage_seconds", 0.0)) if state else 0.0
+        self.logged_outage = 0.0
+        self.setup_seconds = 0.0
+
+    def outage(self) -> float:
+        return self.outage_prior + self.writer.outage_seconds - self.outage_base
+
+    def open(self) -> None:
+        sweep, state = self.sweep, self.state
+        if state is None:
+            # A trial restarting without a checkpoint replaces any runs an earlier attempt left.
+            mine = {Tag.SWEEP: sweep.sweep_run_id, Tag.TRIAL_ID: self.trial_id}
+            self.tracker = MlflowReporter.start(
+                self.writer, sweep.experiment, self.config, parent=sweep.sweep_run_id,
+                run_name=self.variant or f"trial-{self.trial_id}",
+                tags={**mine, Tag.NODE_ID: self.node_id, **({Tag.VARIANT: self.variant} if self.variant else {})},
+                log_models=sweep.log_models, deferred=True, run_kind=Kind.TRIAL, rep_tags=mine, replace=mine,
+            )
+            self.runs = self.tracker.commit()
+            self.trainer = Trainer(self.config, FanOutReporter([self.tracker, self.episodes]))
+        else:
+            trainer = self.trainer = Trainer(self.config, None)
+            trainer.load_state_dict(state["trainer"])
+            tracker = self.tracker = MlflowReporter.adopt(self.writer, self.config, self.runs, set(trainer.results),
+                                                          log_models=sweep.log_models, deferred=True)
+            tracker.resume(update=trainer.updates)
+            trainer.reporter = FanOutReporter([tracker, self.episodes])
+            tracker.set_tags(SET, {Tag.RESTORED: str(self.restores)})
+        self.tracker.set_tags(SET, {Tag.NODE_ID: self.node_id})
+
+    def train(self) -> None:
+        faults = FaultInjector(self.sweep.fault, first_attempt=self.state is None)
+        last = time.monotonic()
+        while self.trainer.step():
+            faults.after_step(self.trainer)
+            if time.monotonic() - last >= self.sweep.checkpoint_seconds:
+                self.report(final=False)
+                last = time.monotonic()
+        self.report(final=True)
+
+    def _log_outage(self, stamp: int) -> None:
+        outage = self.outage()
+        if outage > self.logged_outage:
+            self.logged_outage = outage
+            self.tracker.log_metrics(SET, [(Metric.TRACKING_OUTAGE_SECONDS, outage, stamp, self.trainer.updates)])
+
+    def report(self, final: bool) -> None:
+        """Commit MLflow's writes, then report to Tune with a checkpoint of the same moment."""
+        from ray import tune
+
+        trainer, tracker, runs = self.trainer, self.tracker, self.runs
+        rows = [r.as_dict() for r in trainer.ordered_results()]
+        score, solved, mean_val = objective_of(rows)
+        metrics = {
+            "objective": score,
+            "solved": solved,
+            "mean_validation_return": mean_val,
+            "finished_repetitions": len(rows),
+            "episodes": self.episodes.episodes,
+            "mlflow_run_id": runs[SET],
+            "pgservice_node_id": self.node_id,
+            "complete": final,
+            "trainer_seconds": trainer.elapsed,
+            "setup_seconds": self.setup_seconds,
+        }
+        if final:
+            full = [r | {"mlflow_run_id": runs.get(f"rep{r.get('index', i)}")} for i, r in enumerate(rows)]
+            metrics["repetitions_json"] = json.dumps(full)
+            # The objective itself is logged below, at step = updates, as at every report.
+            tracker.finish_set(rows, extra_metrics={Metric.WALL_SECONDS: trainer.elapsed},
+                               tags={Tag.TRIAL_ID: self.trial_id})
+        stamp = now_ms()
+        tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
+        self._log_outage(stamp)
+        tracker.commit()  # MLflow now holds exactly what this checkpoint holds
+        if final and self.outage() > self.logged_outage:
+            self._log_outage(stamp)  # the final commit itself waited
+            tracker.commit()
+        metrics["tracking_outage_seconds"] = self.outage()
+        state = {"trainer": trainer.state_dict(), "runs": runs, "episodes": self.episodes.episodes,
+                 "restores": self.restores, "outage_seconds": self.outage()}
+        with checkpoint_directory(state) as d:
+            tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
+
+    def end_runs(self, status: str) -> None:
+        """End the attempt's open runs with status (tried once if the writer has failed)."""
+        try:
+            if self.tracker is not None:
+                self.tracker.abandon(status)
+            else:
+                MlflowReporter.end_runs(self.writer, self.runs, status)
+        except Exception:  # noqa: BLE001 - the trial's own error is the one to surface
+            pass

@@ -1,0 +1,61 @@
+"""Where commands read and write: tune_configs files, `--output` files, directories they create.
+
+Every check here runs before any work starts; a problem is one ConfigError line (exit 2).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from pgservice.engine.config import ConfigError
+
+CONFIGS_ENV = "PGSERVICE_CONFIGS"  # the image sets it: where its copy of tune_configs/ is
+
+
+def output_file(path: Path | None) -> Path | None:
+    """An --output file must be writable before any work starts; its absolute path."""
+    if path is None:
+        return None
+    path = path.expanduser().resolve()
+    parent = path.parent
+    if path.is_dir():
+        raise ConfigError(f"output: {path} is a directory")
+    if not parent.exists():
+        raise ConfigError(f"output: directory {parent} does not exist")
+    existed = path.exists()
+    try:  # a real open: permission bits alone say nothing for root or a read-only mount
+        with open(path, "a"):
+            pass
+    except OSError as err:
+        raise ConfigError(f"output: {path} is not writable ({err.strerror})") from None
+    if not existed:
+        path.unlink(missing_ok=True)
+    return path
+
+
+def writable_dir(path: Path, flag: str) -> None:
+    """A directory the command will write to: created if missing, and writable."""
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{flag}: cannot create {path} ({err.strerror})") from None
+    if not os.access(path, os.W_OK):
+        raise ConfigError(f"{flag}: {path} is not writable")
+
+
+def config_file(name: str, flag: str = "--config") -> Path:
+    """A tune_configs file: ./tune_configs, then $PGSERVICE_CONFIGS (the image sets it), then
+    the directory beside the package (a source checkout)."""
+    places = [Path.cwd() / "tune_configs"]
+    if os.environ.get(CONFIGS_ENV):
+        places.append(Path(os.environ[CONFIGS_ENV]))
+    places.append(Path(__file__).resolve().parents[1] / "tune_configs")
+    for c in places:
+        if (c / name).exists():
+            return c / name
+    raise ConfigError(f"{flag}: no {name} in {', '.join(str(c) for c in places)}; pass {flag} FILE")
+
+
+def default_space_file(algo: str) -> Path:
+    return config_file("reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml", flag="--space")

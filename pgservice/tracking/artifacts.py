@@ -1,0 +1,57 @@
+"""What a repetition run holds besides metrics: validation histograms and the exported models."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def non_limit_histogram(returns: np.ndarray, truncated: np.ndarray, title: str):
+    """A matplotlib figure of the returns of episodes that ended before the time limit."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    short = returns[~truncated]
+    if short.size:
+        ax.hist(short, bins=min(50, max(5, short.size // 4)), color="tab:blue", alpha=0.8)
+    ax.set_title(f"{title}: {short.size} of {returns.size} episodes below the time limit")
+    ax.set_xlabel("validation return")
+    ax.set_ylabel("episodes")
+    fig.tight_layout()
+    return fig
+
+
+def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax: bool) -> str:
+    """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI."""
+    import mlflow
+    import mlflow.pytorch
+    import torch
+
+    from pgservice.engine.policy import export_mlp
+
+    module = export_mlp(tensors, softmax)
+    # Several rows keep the exported batch dimension dynamic (one row would fix it at 1).
+    example = np.zeros((8, tensors[0].shape[0]), dtype=np.float32)
+    mlflow.set_tracking_uri(tracking_uri)
+    info = mlflow.pytorch.log_model(
+        module,
+        name=name,
+        input_example=example,
+        run_id=run_id,
+        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+        serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
+    )
+    return info.model_uri
+
+
+def mlp_tensors(module) -> list:
+    """An exported MLP's weights as [W (in, out), b (1, out)] pairs, as BatchedMLP holds them."""
+    import torch
+
+    out = []
+    for layer in module:
+        if isinstance(layer, torch.nn.Linear):
+            out += [layer.weight.detach().T.contiguous(), layer.bias.detach().reshape(1, -1).clone()]
+    return out

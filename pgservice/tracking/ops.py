@@ -1,0 +1,262 @@
+"""The writes a tracking writer makes, one small dataclass each, and the run store they act on.
+
+A reporter builds ops in the trainer's process; the writer process applies them, in order,
+to a `RunStore` (an MLflow client plus the key -> run id map). Runs are named by keys
+("set", "rep0", ...) the reporter chooses. Every op is safe to apply again after a failure
+that left it half done (see tracking/retry.py): metrics are re-sent with their original
+timestamps (MLflow drops exact duplicates), tags and artifacts overwrite, and a run is
+created once (a token tag is looked up before creating it again).
+"""
+
+from __future__ import annotations
+
+import sys
+import uuid
+from dataclasses import dataclass, field
+from typing import Any, ClassVar
+
+from pgservice.engine.config import one_line
+from pgservice.tracking.schema import Tag
+
+METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
+PARAM_BATCH = 100  # and on params
+
+# One metric point as the reporter builds it: (name, value, timestamp ms, step).
+MetricPoint = tuple[str, float, int, int]
+
+
+class RunStore:
+    """What the ops write through: one MLflow client and the state the run keys need."""
+
+    def __init__(self, tracking_uri: str) -> None:
+        from mlflow import MlflowClient
+
+        self.uri = tracking_uri
+        self.client = MlflowClient(tracking_uri)
+        self.runs: dict[str, str] = {}  # key -> run id
+        self.adopted_tags: dict[str, dict[str, str]] = {}  # key -> the pgservice./model_uri. tags
+        self.latest_steps: dict[str, dict[str, int]] = {}  # adopted key -> metric -> latest step
+        self.experiments: dict[str, str] = {}
+        self.retrying = False  # the op being applied was tried before (CreateRun looks for its token)
+        self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
+
+    def experiment_id(self, name: str) -> str:
+        if name not in self.experiments:
+            from pgservice.tracking.store import ensure_experiment
+
+            self.experiments[name] = ensure_experiment(self.uri, name)
+        return self.experiments[name]
+
+
+@dataclass
+class Op:
+    label: ClassVar[str] = "op"  # names the op in error messages
+
+    def apply(self, store: RunStore) -> None:
+        raise NotImplementedError
+
+
+@dataclass
+class CreateRun(Op):
+    """Create a run (child of `parent`, a key or a run id) with its tags and params."""
+
+    label: ClassVar[str] = "create"
+    key: str
+    experiment: str
+    parent: str | None
+    run_name: str
+    tags: dict[str, str]
+    params: dict[str, str]
+
+    def apply(self, store: RunStore) -> None:
+        from mlflow.entities import Param
+
+        token = self.tags.setdefault(Tag.CREATE_TOKEN, uuid.uuid4().hex)  # kept in the op across retries
+        tags = dict(self.tags)
+        if self.parent is not None:
+            tags[Tag.PARENT] = store.runs.get(self.parent, self.parent)
+        exp_id = store.experiment_id(self.experiment)
+        run = None
+        if store.retrying:  # an earlier attempt may have created the run before failing
+            found = store.client.search_runs([exp_id], filter_string=f"tags.`{Tag.CREATE_TOKEN}` = '{token}'",
+                                             max_results=1)
+            run = found[0] if found else None
+        if run is None:
+            run = store.client.create_run(exp_id, run_name=self.run_name, tags=tags)
+        if store.retrying:
+            # A lost attempt may still be committed after the lookup above: look again when
+            # the run ends and delete any second run carrying the token.
+            store.recheck[self.key] = (exp_id, token)
+        store.runs[self.key] = run.info.run_id
+        items = [Param(k, v) for k, v in self.params.items()]
+        for i in range(0, len(items), PARAM_BATCH):
+            store.client.log_batch(run.info.run_id, params=items[i : i + PARAM_BATCH])
+
+
+@dataclass
+class NameRun(Op):
+    """Name an existing run that stays as it is (a finished repetition of a restored trial)."""
+
+    label: ClassVar[str] = "known"
+    key: str
+    run_id: str
+
+    def apply(self, store: RunStore) -> None:
+        store.runs[self.key] = self.run_id
+
+
+@dataclass
+class AdoptRun(NameRun):
+    """Continue in an existing run (a restored trial): read back what it holds, mark it RUNNING."""
+
+    label: ClassVar[str] = "adopt"
+
+    def apply(self, store: RunStore) -> None:
+        super().apply(store)
+        client = store.client
+        run = client.get_run(self.run_id)
+        store.adopted_tags[self.key] = {k: v for k, v in run.data.tags.items() if k.startswith(Tag.ADOPTED_PREFIXES)}
+        # The latest step of every metric: a restored trial does not send those steps again.
+        store.latest_steps[self.key] = {
+            name: max(int(m.step) for m in client.get_metric_history(self.run_id, name)) for name in run.data.metrics
+        }
+        client.update_run(self.run_id, status="RUNNING")
+
+
+@dataclass
+class PurgeRuns(Op):
+    """Delete the runs carrying all these tags (a trial restarting from scratch replaces them)."""
+
+    label: ClassVar[str] = "purge"
+    experiment: str
+    tags: dict[str, str]
+
+    def apply(self, store: RunStore) -> None:
+        query = " and ".join(f"tags.`{k}` = '{v}'" for k, v in self.tags.items())
+        for run in store.client.search_runs([store.experiment_id(self.experiment)], filter_string=query,
+                                            max_results=10000):
+            store.client.delete_run(run.info.run_id)
+
+
+@dataclass
+class LogMetrics(Op):
+    """Metric points, in batches of METRIC_BATCH."""
+
+    label: ClassVar[str] = "metrics"
+    key: str
+    metrics: list[MetricPoint]
+
+    def apply(self, store: RunStore) -> None:
+        from mlflow.entities import Metric
+
+        run_id = store.runs[self.key]
+        items = [Metric(k, v, ts, step) for k, v, ts, step in self.metrics]
+        for i in range(0, len(items), METRIC_BATCH):
+            store.client.log_batch(run_id, metrics=items[i : i + METRIC_BATCH])
+
+
+@dataclass
+class SetTags(Op):
+    """Tags on a run (they overwrite)."""
+
+    label: ClassVar[str] = "tags"
+    key: str
+    tags: dict[str, str]
+
+    def apply(self, store: RunStore) -> None:
+        from mlflow.entities import RunTag
+
+        store.client.log_batch(store.runs[self.key], tags=[RunTag(k, v) for k, v in self.tags.items()])
+
+
+@dataclass
+class LogDict(Op):
+    """A JSON artifact (a validation's returns)."""
+
+    label: ClassVar[str] = "dict"
+    key: str
+    data: dict[str, Any]
+    path: str
+
+    def apply(self, store: RunStore) -> None:
+        store.client.log_dict(store.runs[self.key], self.data, self.path)
+
+
+@dataclass
+class LogHistogram(Op):
+    """A validation's histogram of the returns of episodes that ended before the time limit."""
+
+    label: ClassVar[str] = "hist"
+    key: str
+    returns: Any  # np.ndarray
+    truncated: Any  # np.ndarray of bool
+    title: str
+    path: str
+
+    def apply(self, store: RunStore) -> None:
+        import matplotlib.pyplot as plt
+
+        from pgservice.tracking.artifacts import non_limit_histogram
+
+        fig = non_limit_histogram(self.returns, self.truncated, self.title)
+        try:
+            store.client.log_figure(store.runs[self.key], fig, self.path)
+        finally:
+            plt.close(fig)
+
+
+@dataclass
+class LogModel(Op):
+    """An MLP (as [W, b] tensors) exported and logged as an MLflow pytorch model; its URI tagged."""
+
+    label: ClassVar[str] = "model"
+    key: str
+    name: str
+    tensors: list = field(repr=False)
+    softmax: bool = False
+
+    def apply(self, store: RunStore) -> None:
+        from pgservice.tracking.artifacts import log_torch_model
+
+        uri = log_torch_model(store.uri, store.runs[self.key], self.name, self.tensors, self.softmax)
+        SetTags(self.key, {Tag.model_uri(self.name): uri}).apply(store)
+
+
+@dataclass
+class EndRun(Op):
+    """End a run with status (FINISHED, FAILED, KILLED); a run created on a retry checks for a twin."""
+
+    label: ClassVar[str] = "end"
+    key: str
+    status: str
+
+    def apply(self, store: RunStore) -> None:
+        if self.key in store.runs:
+            store.client.set_terminated(store.runs[self.key], self.status)
+            if self.key in store.recheck:
+                _drop_duplicates(store, self.key, *store.recheck[self.key])
+
+
+def _drop_duplicates(store: RunStore, key: str, exp_id: str, token: str) -> None:
+    """Delete (soft) the runs with this key's creation token other than the one in use.
+
+    Such a run is a creation request that timed out on the client but was committed by
+    the server after the retry had looked for it: empty, never written to by pgservice.
+    """
+    from pgservice.tracking.retry import transient
+
+    ours = store.runs[key]
+    client = store.client
+    try:
+        for run in client.search_runs([exp_id], filter_string=f"tags.`{Tag.CREATE_TOKEN}` = '{token}'"):
+            if run.info.run_id != ours:
+                client.set_tag(run.info.run_id, Tag.DUPLICATE_OF, ours)
+                client.set_terminated(run.info.run_id, "KILLED")
+                client.delete_run(run.info.run_id)
+    except Exception as err:  # noqa: BLE001
+        if transient(err):
+            raise  # the retry applies the whole EndRun again; set_terminated is idempotent
+        # A cleanup, not a write the run needs: a permanent failure must not fail the trial.
+        print(f"pgservice tracking: could not look for a duplicate of run {ours}: {one_line(err)}",
+              file=sys.stderr, flush=True)
+    del store.recheck[key]

@@ -1,0 +1,297 @@
+"""The engine's Reporter written to MLflow: one run per set, one nested run per repetition.
+
+Per repetition run: params (the config, the seed), the training return of every episode
+(step = episode index) plus sigma, last-100 mean and losses every 5th update (step =
+episodes trained), every validation's returns as JSON and a histogram PNG of the returns of
+episodes that did not reach the time limit (CartPole: the non-500 returns), the actor (and
+critic) as MLflow pytorch models, and tags with status and reason (names: tracking/schema.py).
+
+The reporter only builds ops (tracking/ops.py); a TrackingWriter process applies them. In
+deferred mode (Tune trials) nothing reaches MLflow until commit(), which is called right
+before a checkpoint, so MLflow never holds more than the last checkpoint plus what is about
+to be checkpointed: a trial restored from it replays the same events into the same runs
+without duplicates.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+
+from pgservice.engine.config import TrainConfig
+from pgservice.engine.results import validated_summary
+from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
+from pgservice.tracking.artifacts import mlp_tensors
+from pgservice.tracking.ops import (
+    METRIC_BATCH,
+    AdoptRun,
+    CreateRun,
+    EndRun,
+    LogDict,
+    LogHistogram,
+    LogMetrics,
+    LogModel,
+    MetricPoint,
+    NameRun,
+    Op,
+    PurgeRuns,
+    SetTags,
+)
+from pgservice.tracking.schema import UPDATE_METRICS_EVERY, Artifact, Kind, Metric, Tag
+from pgservice.tracking.writer import TrackingWriter
+
+SET = "set"  # the writer's key of the set's (or trial's) run; repetitions are rep<i>
+
+
+def config_params(config: TrainConfig) -> dict[str, str]:
+    data = config.model_dump(mode="json")
+    data["variant"] = config.variant
+    return {k: json.dumps(v) if isinstance(v, (list, dict)) else str(v) for k, v in data.items()}
+
+
+def now_ms() -> int:
+    return int(time.time() * 1000)
+
+
+class MlflowReporter:
+    """Reporter for one set's run tree; the runs are keys "set" and "rep<i>" in the writer."""
+
+    def __init__(self, writer: TrackingWriter, config: TrainConfig, log_models: bool = True,
+                 deferred: bool = False) -> None:
+        self.writer = writer
+        self.config = config
+        self.log_models = log_models
+        self.deferred = deferred
+        self.keys = [f"rep{i}" for i in range(config.repetitions)]
+        self.pending: dict[str, list[MetricPoint]] = {k: [] for k in self.keys}
+        self.queued: list[Op] = []
+        self.open = set(self.keys)
+        self.seconds = 0.0  # time the trainer's process spent in this reporter
+        # A restored trial replays updates that MLflow may already hold (committed after the
+        # checkpoint it restored from): events up to this update are not sent again.
+        self.skip_until_update = 0
+        self.current_update = 0
+        # What the adopted runs already hold (read back by resume()): per key the latest step
+        # of each metric, and the pgservice./model_uri. tags. A commit cut short by a failure
+        # leaves a prefix of its metrics in MLflow; the replay sends the rest.
+        self.logged_steps: dict[str, dict[str, int]] = {}
+        self.logged_tags: dict[str, dict[str, str]] = {}
+
+    # -- opening the run tree ---------------------------------------------------------------
+    @classmethod
+    def start(cls, writer: TrackingWriter, experiment: str, config: TrainConfig, *, parent: str | None = None,
+              run_name: str | None = None, tags: dict[str, str] | None = None, log_models: bool = True,
+              deferred: bool = False, run_kind: str = Kind.SET, rep_tags: dict[str, str] | None = None,
+              replace: dict[str, str] | None = None) -> MlflowReporter:
+        """Create the set's run (child of `parent`, a run id) and one nested run per repetition.
+
+        `replace`: tags of runs an earlier attempt left (a trial restarting without a
+        checkpoint); those runs are deleted first.
+        """
+        rep = cls(writer, config, log_models, deferred)
+        if replace:
+            writer.send(PurgeRuns(experiment, replace))
+        params = config_params(config)
+        writer.send(CreateRun(SET, experiment, parent, run_name or f"{config.variant}-seed{config.seed}",
+                              {Tag.KIND: run_kind, **(tags or {})}, params))
+        for i, seed in enumerate(config.seeds()):
+            writer.send(CreateRun(f"rep{i}", experiment, SET, f"rep{i}-seed{seed}",
+                                  {Tag.KIND: Kind.REPETITION, Tag.REPETITION: str(i), **(rep_tags or {})},
+                                  params | {"repetition_seed": str(seed), "repetition": str(i)}))
+        return rep
+
+    @classmethod
+    def adopt(cls, writer: TrackingWriter, config: TrainConfig, runs: dict[str, str], finished: set[int],
+              log_models: bool = True, deferred: bool = False) -> MlflowReporter:
+        """Continue in existing runs (a restored trial); finished repetitions stay as they are.
+
+        Call resume() next, before the first event."""
+        rep = cls(writer, config, log_models, deferred)
+        writer.send(AdoptRun(SET, runs[SET]))
+        for i, key in enumerate(rep.keys):
+            if i in finished:
+                rep.open.discard(key)
+                writer.send(NameRun(key, runs[key]))
+            else:
+                writer.send(AdoptRun(key, runs[key]))
+        return rep
+
+    def resume(self, update: int) -> None:
+        """After adopt(): read back what the runs hold, so that replayed events up to the
+        last committed update, and metric steps MLflow holds, are not sent again."""
+        self.writer.barrier()
+        self.skip_until_update = int(self.writer.adopted_tags.get(SET, {}).get(Tag.COMMITTED_UPDATE, "0"))
+        self.logged_steps = dict(self.writer.latest_steps)
+        self.logged_tags = dict(self.writer.adopted_tags)
+        self.current_update = update
+
+    # -- Reporter ---------------------------------------------------------------------------
+    def on_update(self, event: UpdateEvent) -> None:
+        self.current_update = event.update
+        if event.update <= self.skip_until_update:
+            return
+        started = time.perf_counter()
+        ts = now_ms()
+        for j, i in enumerate(event.rows):
+            key = self.keys[i]
+            out = self.pending[key]
+            first = event.first_episode[j]
+            out.extend((Metric.TRAIN_RETURN, float(r), ts, first + k) for k, r in enumerate(event.returns[j]))
+            if event.update % UPDATE_METRICS_EVERY:
+                continue
+            step = first + len(event.returns[j])
+            out.append((Metric.SIGMA, event.sigma[j], ts, step))
+            for name, value in (
+                (Metric.TRAIN_RETURN_LAST100, event.recent_mean[j]),
+                (Metric.ACTOR_LOSS, event.actor_loss[j]),
+                (Metric.CRITIC_LOSS, None if event.critic_loss is None else event.critic_loss[j]),
+            ):
+                if value is not None and np.isfinite(value):
+                    out.append((name, float(value), ts, step))
+            if len(out) >= METRIC_BATCH:
+                self._flush(key)
+        self.seconds += time.perf_counter() - started
+
+    def on_validation(self, event: ValidationEvent) -> None:
+        if self.current_update <= self.skip_until_update:
+            return
+        started = time.perf_counter()
+        key = self.keys[event.index]
+        ts = now_ms()
+        self.pending[key] += [
+            (Metric.VALIDATION_MEAN, event.mean, ts, event.attempt),
+            (Metric.VALIDATION_TRAIN_EPISODES, float(event.train_episodes), ts, event.attempt),
+        ]
+        self._flush(key)
+        data = {
+            "attempt": event.attempt,
+            "mean": event.mean,
+            "passed": event.passed,
+            "train_episodes": event.train_episodes,
+            "returns": event.returns.tolist(),
+            "truncated": event.truncated.astype(bool).tolist(),
+        }
+        self._emit(LogDict(key, data, Artifact.validation(event.attempt)))
+        self._emit(LogHistogram(key, np.asarray(event.returns), np.asarray(event.truncated, dtype=bool),
+                                f"attempt {event.attempt}", Artifact.validation_histogram(event.attempt)))
+        self.seconds += time.perf_counter() - started
+
+    def on_finish(self, event: FinishEvent) -> None:
+        key = self.keys[event.result.index]
+        if self.current_update <= self.skip_until_update:
+            # MLflow holds this finish already; adopt() had marked the run RUNNING again.
+            self._emit(EndRun(key, "FINISHED"))
+            self.open.discard(key)
+            return
+        started = time.perf_counter()
+        result = event.result
+        ts = now_ms()
+        metrics = [
+            (Metric.TRAIN_EPISODES, float(result.train_episodes), ts, 0),
+            (Metric.VALIDATION_ATTEMPTS, float(len(result.validations)), ts, 0),
+            (Metric.SOLVED, 1.0 if result.status == "solved" else 0.0, ts, 0),
+            (Metric.WALL_SECONDS, result.wall_seconds, ts, 0),
+        ]
+        if result.criterion_episodes is not None:
+            metrics.append((Metric.CRITERION_EPISODES, float(result.criterion_episodes), ts, 0))
+        if result.validations:
+            metrics.append((Metric.VALIDATION_BEST, max(result.validations), ts, 0))
+            metrics.append((Metric.VALIDATION_LAST, result.validations[-1], ts, 0))
+        self.pending[key] += metrics
+        self._flush(key)
+        self._emit(SetTags(key, {Tag.STATUS: result.status, Tag.REASON: result.reason or ""}))
+        if self.log_models:
+            held = self.logged_tags.get(key, {})
+            if Tag.model_uri("actor") not in held:
+                self._emit(LogModel(key, "actor", mlp_tensors(event.actor), True))
+            if event.critic is not None and Tag.model_uri("critic") not in held:
+                self._emit(LogModel(key, "critic", mlp_tensors(event.critic), False))
+        self._emit(EndRun(key, "FINISHED"))
+        self.open.discard(key)
+        self.seconds += time.perf_counter() - started
+
+    # -- writes of the caller's own -----------------------------------------------------------
+    def set_tags(self, key: str, tags: dict[str, str]) -> None:
+        self._emit(SetTags(key, tags))
+
+    def log_metrics(self, key: str, metrics: list[MetricPoint]) -> None:
+        self._emit(LogMetrics(key, list(metrics)))
+
+    # -- committing and ending ---------------------------------------------------------------
+    def commit(self) -> dict[str, str]:
+        """Send everything held back and wait until it is written; the key -> run id map."""
+        for key in self.keys:
+            self._flush(key)
+        if self.deferred:
+            # Never backwards: a restored trial replaying updates MLflow already holds.
+            committed = max(self.current_update, self.skip_until_update)
+            self.queued.append(SetTags(SET, {Tag.COMMITTED_UPDATE: str(committed)}))
+        for op in self.queued:
+            if isinstance(op, LogMetrics) and op.key in self.logged_steps:
+                op = LogMetrics(op.key, self._not_logged(op.key, op.metrics))
+                if not op.metrics:
+                    continue
+            self.writer.send(op)
+        self.queued.clear()
+        return self.writer.barrier()
+
+    def finish_set(self, results: list[dict[str, Any]] | None, status: str = "FINISHED",
+                   extra_metrics: dict[str, float] | None = None, tags: dict[str, str] | None = None) -> None:
+        """End still-open repetition runs with status and the set's run with summary metrics."""
+        for key in sorted(self.open):
+            self._flush(key)
+            self._emit(EndRun(key, status))
+        self.open.clear()
+        ts = now_ms()
+        metrics = [(k, float(v), ts, 0) for k, v in (extra_metrics or {}).items()]
+        if results:
+            solved, mean_validation = validated_summary(results)
+            metrics += [(Metric.SOLVED_COUNT, float(solved), ts, 0), (Metric.REPETITIONS, float(len(results)), ts, 0)]
+            if solved:
+                metrics.append((Metric.MEAN_VALIDATION_RETURN, mean_validation, ts, 0))
+        if metrics:
+            self._emit(LogMetrics(SET, metrics))
+        if tags:
+            self._emit(SetTags(SET, tags))
+        self._emit(EndRun(SET, status))
+
+    def abandon(self, status: str) -> None:
+        """End the open runs with status (FAILED, KILLED), dropping what was not committed."""
+        self.queued.clear()
+        for key in sorted(self.open):
+            self.writer.send(EndRun(key, status))
+        self.writer.send(EndRun(SET, status))
+        self.writer.barrier(timeout=60)
+
+    @staticmethod
+    def end_runs(writer: TrackingWriter, runs: dict[str, str], status: str) -> None:
+        """End runs known only by id (an attempt that failed before its reporter existed)."""
+        keys = sorted(k for k in runs if k != SET)
+        for key in keys:
+            writer.send(NameRun(key, runs[key]))
+        if SET in runs:
+            writer.send(NameRun(SET, runs[SET]))
+        for key in keys:
+            writer.send(EndRun(key, status))
+        writer.send(EndRun(SET, status))
+        writer.barrier(timeout=60)
+
+    def _not_logged(self, key: str, metrics: list[MetricPoint]) -> list[MetricPoint]:
+        """The metrics past the latest step MLflow holds for their name (steps only grow)."""
+        latest = self.logged_steps[key]
+        return [m for m in metrics if m[3] > latest.get(m[0], -1)]
+
+    def _flush(self, key: str) -> None:
+        out = self.pending[key]
+        if out:
+            self._emit(LogMetrics(key, list(out)))
+            out.clear()
+
+    def _emit(self, op: Op) -> None:
+        if self.deferred:
+            self.queued.append(op)
+        else:
+            self.writer.send(op)
