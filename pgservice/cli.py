@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Optional
@@ -61,9 +62,11 @@ def train(
     experiment: str = typer.Option("pgservice-train", help="MLflow experiment name"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live progress display"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic as MLflow models"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
     **values: Any,
 ) -> None:
     """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
+    _quiet(verbose)
     cfg = merged_config(config, config_values(values))
     output = output_file(output)
 
@@ -82,11 +85,12 @@ def train(
     if output is not None:
         output.write_text(json.dumps(summary, indent=2))
         console.print(f"summary written to {output}")
+    _next_steps(console, uri, summary["mlflow_parent_run_id"])
 
 
 @app.command()
 def tune(
-    algo: str = typer.Option(..., help="reinforce or actor-critic"),
+    algo: Optional[str] = typer.Option(None, help="reinforce or actor-critic (with --resume: the sweep's)"),
     search: str = typer.Option("random", help="random (the report's grids) or optuna (TPE)"),
     space: Optional[Path] = typer.Option(None, "--space", help="search-space YAML [tune_configs/<algo>.yaml]"),
     num_samples: int = typer.Option(10, "--num-samples", help="hyperparameter sets to try"),
@@ -112,9 +116,12 @@ def tune(
     output: Optional[Path] = typer.Option(None, help="write the sweep table JSON here"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Sweep hyperparameters on Ray Tune (random or Optuna), tracked as sweep -> trial -> repetition."""
     import datetime
+
+    _quiet(verbose)
 
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
@@ -124,8 +131,10 @@ def tune(
     from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
-    if algo not in ALGOS:
+    if algo is not None and algo not in ALGOS:
         _fail(f"--algo: {algo!r} is not one of {', '.join(ALGOS)}")
+    if algo is None and resume is None:
+        _fail("--algo: a new sweep needs --algo (reinforce or actor-critic); --resume NAME alone continues one")
     check_search(search)
     for flag, value, low in (("--num-samples", num_samples, 1), ("--repetitions", repetitions, 1),
                              ("--confirm", confirm, 0), ("--max-concurrent", max_concurrent, 1),
@@ -144,6 +153,8 @@ def tune(
         # Trial-side settings given again apply to the resumed trials (--max-failures is
         # Tune's, fixed when the sweep started).
         spec = SweepSpec.load(storage, resume, **trial_settings)
+        if algo is not None and algo != spec.algo:
+            _fail(f"--algo: the sweep {resume!r} is a {spec.algo} sweep, not {algo}; leave --algo out to resume it")
         check_reachable(spec.tracking_uri)
         check_ray_address(address)
         init_ray(address)
@@ -171,10 +182,12 @@ def tune(
     console = Console()
     console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
                   f"state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at {spec.tracking_uri}")
+    console.print(f"if it is interrupted, continue it with: {_resume_command(spec)}")
     run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
               console=console, output=output)
     if output is not None:
         console.print(f"sweep table written to {output}")
+    _next_steps(console, spec.tracking_uri, spec.sweep_run_id, "sweep")
 
 
 @app.command("reproduce-ablation")
@@ -192,9 +205,12 @@ def reproduce_ablation(
     max_concurrent: Optional[int] = typer.Option(None, "--max-concurrent", help="variants trained at once [cluster CPUs]"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Train the four ablation variants (report §3) as Tune trials, then write the report."""
     import datetime
+
+    _quiet(verbose)
 
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ablation import load_ablation
@@ -236,6 +252,7 @@ def reproduce_ablation(
 
     result = build_report(uri, experiment, out_dir, run_id=spec.sweep_run_id)
     _print_report(console, result)
+    _next_steps(console, uri, spec.sweep_run_id, "ablation")
 
 
 @app.command()
@@ -244,8 +261,10 @@ def report(
     run_id: Optional[str] = typer.Option(None, "--run-id", help="the sweep/ablation run [the newest]"),
     tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
     output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="report directory [reports/<experiment>/]"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Build the report (tables, figures, claims tested) of a sweep or ablation from MLflow."""
+    _quiet(verbose)
     from pgservice.reporting.report import build_report
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
@@ -255,7 +274,71 @@ def report(
     check_reachable(uri)
     out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
     result = build_report(uri, experiment, out_dir, run_id=run_id)
-    _print_report(Console(), result)
+    console = Console()
+    _print_report(console, result)
+    _next_steps(console, uri, result["data"]["run_id"], "study")
+
+
+@app.command()
+def ui(
+    tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
+    host: str = typer.Option("127.0.0.1", help="address to listen on"),
+    port: int = typer.Option(5000, help="port to listen on"),
+) -> None:
+    """Open the MLflow UI on the tracking store (the embedded one by default): starts `mlflow server`
+    on 127.0.0.1 and prints its URL; for an http(s) tracking URI, prints that server's UI address."""
+    from pgservice.tracking.store import resolve_tracking_uri
+    from pgservice.tracking.ui import check_server_ui, is_server, start_ui, ui_address
+
+    if not 0 < port < 65536:
+        _fail(f"--port: {port} is not a port number")
+    uri = resolve_tracking_uri(tracking_uri)
+    if is_server(uri):
+        check_server_ui(uri)
+        print(f"MLflow UI of {uri}: {ui_address(uri)} (a server: nothing to start)")
+        return
+    import signal
+
+    proc = start_ui(uri, host, port)
+    # SIGTERM (a service manager, a test) stops the server with it, as Ctrl-C does.
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    print(f"MLflow UI on {uri}: http://{host}:{port}  (Ctrl-C stops it)", flush=True)
+    try:
+        proc.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)
+
+
+def _quiet(verbose: bool) -> None:
+    """Library start-up chatter (MLflow's database set-up, Ray's token line) off unless --verbose.
+    Set before MLflow is imported; Ray workers and the tracking writer inherit it."""
+    if verbose:
+        os.environ["PGSERVICE_VERBOSE"] = "1"
+        return
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
+
+
+def _resume_command(spec) -> str:
+    from pgservice.tracking.store import embedded_root
+
+    default = str((embedded_root().parent / "tune_results").resolve())
+    storage = "" if os.environ.get("PGSERVICE_STORAGE") or spec.storage == default else f" --storage {spec.storage}"
+    return f"pgservice tune --resume {spec.name}{storage}"
+
+
+def _next_steps(console, tracking_uri: str, run_id: str | None, what: str = "run") -> None:
+    from pgservice.tracking.ui import next_steps
+
+    if run_id:
+        for line in next_steps(tracking_uri, run_id, what):
+            console.print(line, soft_wrap=True)
 
 
 def _print_report(console, result) -> None:

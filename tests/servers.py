@@ -34,7 +34,11 @@ class MlflowServer:
                "--host", "127.0.0.1", "--port", str(self.port),
                "--allowed-hosts", f"127.0.0.1:{self.port},localhost:{self.port}", "--workers", "2"]
         self.proc = subprocess.Popen(cmd, stdout=open(self.log, "ab"), stderr=subprocess.STDOUT,
-                                     start_new_session=True, env={**os.environ, "GIT_PYTHON_REFRESH": "quiet"})
+                                     start_new_session=True,
+                                     # The job runner (a dozen huey processes) serves GenAI evaluations,
+                                     # which nothing here uses; on 2 cores it slows every test beside it.
+                                     env={**os.environ, "GIT_PYTHON_REFRESH": "quiet",
+                                          "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
         deadline = time.time() + timeout
         while time.time() < deadline:
             if self.proc.poll() is not None:

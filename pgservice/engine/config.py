@@ -19,6 +19,15 @@ SELECTED_SETS: dict[str, dict[str, float | int]] = {
 }
 
 
+# The report's letters for two fields, used wherever a set is named for people.
+FIELD_LETTERS = {"update_every": "f", "depth": "n"}
+
+
+def describe_values(values: dict[str, Any]) -> str:
+    """A hyperparameter set in words, e.g. "sigma=0.0671 gamma=0.9975 f=10"."""
+    return " ".join(f"{FIELD_LETTERS.get(k, k)}={v}" for k, v in values.items())
+
+
 class ConfigError(ValueError):
     """A config that cannot be used; the message is one line naming the problem."""
 
@@ -102,6 +111,13 @@ class TrainConfig(BaseModel):
 
     def seeds(self) -> list[int]:
         return [self.seed + i for i in range(self.repetitions)]
+
+    def label(self) -> str:
+        """The set in words: its variant and the report's hyperparameters."""
+        values = {"sigma": self.sigma, "gamma": self.gamma, "update_every": self.update_every}
+        if self.uses_critic:
+            values["depth"] = self.depth
+        return f"{self.variant} {describe_values(values)}"
 
 
 def format_validation_error(err: ValidationError, source: str = "config") -> str:

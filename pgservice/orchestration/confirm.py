@@ -20,7 +20,7 @@ def confirm_winner(spec: SweepSpec, space: SearchSpace, best: dict[str, Any], n:
     config = point_to_config(space, best["params"], overrides)
     writer = TrackingWriter(spec.tracking_uri, retry_seconds=spec.tracking_retry_seconds)
     mine = {Tag.SWEEP: spec.sweep_run_id}
-    tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id, run_name="confirm",
+    tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id, run_name=f"confirm {config.label()}",
                                    tags=mine, run_kind=Kind.CONFIRM, rep_tags=mine, log_models=spec.log_models)
     results = Trainer(config, FanOutReporter([tracker])).run()
     rows = [r.as_dict() for r in results]

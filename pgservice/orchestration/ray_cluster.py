@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import os
 import socket
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 from urllib.parse import urlparse
 
@@ -30,7 +32,35 @@ def check_ray_address(address: str | None) -> None:
         raise ConfigError(f"address: Ray cluster at {host}:{port} is unreachable ({err.strerror or err})") from None
 
 
+@contextmanager
+def _quiet_native_stderr() -> Iterator[None]:
+    """Ray's C++ start-up lines ("Generated new authentication token ...") off, unless verbose.
+
+    They are written to file descriptor 2 by native code, so sys.stderr cannot catch them;
+    failures still surface as Python exceptions."""
+    if os.environ.get("PGSERVICE_VERBOSE"):
+        yield
+        return
+    import sys
+
+    sys.stderr.flush()
+    saved = os.dup(2)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+        os.close(devnull)
+
+
 def init_ray(address: str | None) -> None:
+    with _quiet_native_stderr():
+        _init_ray(address)
+
+
+def _init_ray(address: str | None) -> None:
     import ray
 
     if ray.is_initialized():

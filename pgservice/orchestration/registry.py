@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 from typing import Any
 
+from pgservice.engine.config import describe_values
 from pgservice.orchestration.spec import SweepSpec
-from pgservice.tracking.schema import VersionTag
+from pgservice.tracking.schema import Alias, VersionTag
 from pgservice.tracking.sweep_runs import SweepRuns
 
 
@@ -20,6 +22,18 @@ def register_best(runs: SweepRuns, spec: SweepSpec, best: dict[str, Any]) -> dic
         return None
     env = spec.overrides.get("env") or spec.space().fixed.get("env", "CartPole-v1")
     name = f"pgservice-{env}-{spec.algo}"
-    version = runs.register_model(uri, name, {VersionTag.SWEEP: spec.name, VersionTag.TRIAL_ID: str(best["trial_id"]),
-                                              VersionTag.REPETITION_RUN_ID: rep["mlflow_run_id"]})
-    return {"name": name, "version": version, "source": uri}
+    tags = {VersionTag.SWEEP: spec.name, VersionTag.SWEEP_RUN_ID: spec.sweep_run_id,
+            VersionTag.TRIAL_ID: str(best["trial_id"]), VersionTag.TRIAL_RUN_ID: str(best["mlflow_run_id"]),
+            VersionTag.REPETITION_RUN_ID: rep["mlflow_run_id"], VersionTag.SET: json.dumps(best["params"])}
+    description = (f"The actor of repetition seed {rep['seed']} (final validation {rep['validation_mean']}) of the "
+                   f"best set {describe_values(best['params'])} of sweep {spec.name!r} ({best['solved']}/"
+                   f"{len(best['repetitions'])} repetitions validated), trial {best['trial_id']}.")
+    version = runs.register_model(uri, name, tags, description)
+    return {"name": name, "version": version, "source": uri, "aliases": [Alias.BEST]}
+
+
+def mark_confirmed(runs: SweepRuns, registered: dict[str, Any], confirmed: dict[str, Any], n: int) -> None:
+    """The registered version gets the alias `confirmed` when all n fresh repetitions validated."""
+    if confirmed["solved"] == n:
+        runs.set_alias(registered["name"], Alias.CONFIRMED, registered["version"])
+        registered["aliases"].append(Alias.CONFIRMED)

@@ -21,7 +21,7 @@ from pgservice.orchestration.checkpoints import check_checkpoints
 from pgservice.orchestration.confirm import confirm_winner
 from pgservice.orchestration.fault_injection import fault_from_environment
 from pgservice.orchestration.ray_cluster import cluster_cpus, init_ray
-from pgservice.orchestration.registry import register_best
+from pgservice.orchestration.registry import mark_confirmed, register_best
 from pgservice.orchestration.results import results_csv, sweep_entries, trial_ids_by_path
 from pgservice.orchestration.resume import drop_superseded
 from pgservice.orchestration.search import ray_samplers, search_algorithm, variant_grid
@@ -38,9 +38,17 @@ def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[st
     """A new sweep or ablation: Ray joined (or started) first, then its parent run in MLflow."""
     fields = {**fields, "fault": fault_from_environment()}  # fault injection for the reliability tests
     init_ray(address)  # join (or start) Ray before anything is written to MLflow
+    study = fields.get("study", Kind.SWEEP)
+    if study == Kind.ABLATION:
+        what = f"the variants {', '.join(described)}, {fields['repetitions']} repetitions each"
+    else:
+        what = (f"{fields['num_samples']} sets x {fields['repetitions']} repetitions, {fields['search']} search over "
+                f"{', '.join(described)}")
     fields["sweep_run_id"] = create_sweep_run(
-        fields["tracking_uri"], fields["experiment"], name=fields["name"], study=fields.get("study", Kind.SWEEP),
-        command=fields.get("command", ""), params=study_params(fields, described, fixed))
+        fields["tracking_uri"], fields["experiment"], name=fields["name"], study=study,
+        command=fields.get("command", ""), params=study_params(fields, described, fixed),
+        description=f"{study} {fields['name']} ({fields['algo']}): {what}. Trials are nested below, their "
+                    f"repetitions below them.")
     return SweepSpec(**fields)
 
 
@@ -97,6 +105,8 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             summary["registered_model"] = registered
         if confirm:
             summary["confirm"] = confirm_winner(spec, space, best, confirm, console)
+            if registered:
+                mark_confirmed(runs, registered, summary["confirm"], confirm)
     runs.log_results(results_csv(entries), summary, entries)
     runs.end("FINISHED")
     console.print(sweep_results_table(entries, names))

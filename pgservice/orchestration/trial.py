@@ -15,11 +15,13 @@ import time
 from pathlib import Path
 from typing import Any
 
+from pgservice.engine.config import describe_values
 from pgservice.engine.trainer import FanOutReporter, Trainer
 from pgservice.orchestration.checkpoints import CHECKPOINT_FILE, checkpoint_directory, load_trial_state
 from pgservice.orchestration.fault_injection import FaultInjector
 from pgservice.orchestration.results import objective_of
 from pgservice.orchestration.spec import SweepSpec
+from pgservice.strict_json import plain
 from pgservice.tracking.reporter import SET, MlflowReporter, now_ms
 from pgservice.tracking.schema import Kind, Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
@@ -95,6 +97,7 @@ class TrialAttempt:
                  state: dict[str, Any] | None) -> None:
         self.sweep, self.trial_id, self.node_id, self.state = sweep, trial_id, node_id, state
         self.config = sweep.config_for(point)
+        self.point = point
         self.variant = point.get("variant") if sweep.is_ablation else None
         self.writer = shared_writer(sweep.tracking_uri, sweep.tracking_retry_seconds)
         self.outage_base = self.writer.outage_seconds  # before this attempt's first write
@@ -118,7 +121,8 @@ class TrialAttempt:
             mine = {Tag.SWEEP: sweep.sweep_run_id, Tag.TRIAL_ID: self.trial_id}
             self.tracker = MlflowReporter.start(
                 self.writer, sweep.experiment, self.config, parent=sweep.sweep_run_id,
-                run_name=self.variant or f"trial-{self.trial_id}",
+                run_name=self.variant or f"{describe_values({k: plain(v) for k, v in self.point.items()})} "
+                                         f"[{self.trial_id.split('_')[-1]}]",
                 tags={**mine, Tag.NODE_ID: self.node_id, **({Tag.VARIANT: self.variant} if self.variant else {})},
                 log_models=sweep.log_models, deferred=True, run_kind=Kind.TRIAL, rep_tags=mine, replace=mine,
             )

@@ -10,11 +10,9 @@ from rich.console import Console
 from rich.live import Live
 from rich.table import Table
 
-from pgservice.engine.config import TrainConfig
+from pgservice.engine.config import FIELD_LETTERS, TrainConfig
 from pgservice.engine.results import RepetitionResult
 from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
-
-SHORT_NAMES = {"update_every": "f", "depth": "n"}  # the report's letters
 
 
 def render_table(title: str, columns: list[str], rows: list[list[str]], right: frozenset[str] = frozenset()) -> Table:
@@ -184,6 +182,6 @@ def sweep_results_table(entries: list[dict[str, Any]], names: list[str]) -> Tabl
         rows.append([str(i), str(e["trial_id"]).split("_")[-1], *[str(e["params"][n]) for n in names],
                      f"{e['solved']}/{len(reps)}" if reps else "-", number_or_dash(e["mean_validation_return"]),
                      e["status"], *([e.get("error") or ""] if errors else [])])
-    columns = ["#", "trial", *[SHORT_NAMES.get(n, n) for n in names], "solved", "mean val", "status",
+    columns = ["#", "trial", *[FIELD_LETTERS.get(n, n) for n in names], "solved", "mean val", "status",
                *(["error"] if errors else [])]
     return render_table("sets by objective: validated repetitions, then mean validation return", columns, rows)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 
 
@@ -23,11 +25,19 @@ def non_limit_histogram(returns: np.ndarray, truncated: np.ndarray, title: str):
     return fig
 
 
-def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax: bool) -> str:
-    """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI."""
+def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax: bool,
+                    metrics: dict[str, float] | None = None) -> str:
+    """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI.
+
+    The logged model is made in the run's own experiment (MLflow would put a model logged by
+    run id into the active experiment, `Default` in a process that never set one), carries the
+    run's params, is linked to the run as one of its outputs, and holds `metrics` (the
+    repetition's final validation figures) as its own.
+    """
     import mlflow
     import mlflow.pytorch
     import torch
+    from mlflow.entities import LoggedModelOutput, Metric
 
     from pgservice.engine.policy import export_mlp
 
@@ -35,14 +45,23 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     # Several rows keep the exported batch dimension dynamic (one row would fix it at 1).
     example = np.zeros((8, tensors[0].shape[0]), dtype=np.float32)
     mlflow.set_tracking_uri(tracking_uri)
+    client = mlflow.MlflowClient(tracking_uri)
+    run = client.get_run(run_id)
+    model = mlflow.initialize_logged_model(name=name, source_run_id=run_id, experiment_id=run.info.experiment_id,
+                                           params=dict(run.data.params), model_type="pgservice-" + name)
     info = mlflow.pytorch.log_model(
         module,
         name=name,
+        model_id=model.model_id,
         input_example=example,
-        run_id=run_id,
         pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
         serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
     )
+    client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
+    if metrics:
+        ts = int(time.time() * 1000)
+        client.log_batch(run_id, metrics=[Metric(k, float(v), ts, 0, model_id=model.model_id)
+                                          for k, v in metrics.items()])
     return info.model_uri
 
 

@@ -214,11 +214,12 @@ class LogModel(Op):
     name: str
     tensors: list = field(repr=False)
     softmax: bool = False
+    metrics: dict[str, float] = field(default_factory=dict)  # the logged model's own metrics
 
     def apply(self, store: RunStore) -> None:
         from pgservice.tracking.artifacts import log_torch_model
 
-        uri = log_torch_model(store.uri, store.runs[self.key], self.name, self.tensors, self.softmax)
+        uri = log_torch_model(store.uri, store.runs[self.key], self.name, self.tensors, self.softmax, self.metrics)
         SetTags(self.key, {Tag.model_uri(self.name): uri}).apply(store)
 
 

@@ -95,11 +95,17 @@ class MlflowReporter:
         if replace:
             writer.send(PurgeRuns(experiment, replace))
         params = config_params(config)
-        writer.send(CreateRun(SET, experiment, parent, run_name or f"{config.variant}-seed{config.seed}",
-                              {Tag.KIND: run_kind, **(tags or {})}, params))
-        for i, seed in enumerate(config.seeds()):
-            writer.send(CreateRun(f"rep{i}", experiment, SET, f"rep{i}-seed{seed}",
-                                  {Tag.KIND: Kind.REPETITION, Tag.REPETITION: str(i), **(rep_tags or {})},
+        name = run_name or config.label()
+        seeds = config.seeds()
+        described = (f"{config.label()} on {config.env}: {len(seeds)} repetitions (seeds {seeds[0]}..{seeds[-1]}), "
+                     f"budget {config.budget} trajectories each; the repetitions are nested below")
+        writer.send(CreateRun(SET, experiment, parent, name,
+                              {Tag.KIND: run_kind, Tag.DESCRIPTION: described, **(tags or {})}, params))
+        for i, seed in enumerate(seeds):
+            writer.send(CreateRun(f"rep{i}", experiment, SET, f"{name}, rep {i} (seed {seed})",
+                                  {Tag.KIND: Kind.REPETITION, Tag.REPETITION: str(i),
+                                   Tag.DESCRIPTION: f"repetition {i} (seed {seed}) of {config.label()}",
+                                   **(rep_tags or {})},
                                   params | {"repetition_seed": str(seed), "repetition": str(i)}))
         return rep
 
@@ -205,10 +211,12 @@ class MlflowReporter:
         self._emit(SetTags(key, {Tag.STATUS: result.status, Tag.REASON: result.reason or ""}))
         if self.log_models:
             held = self.logged_tags.get(key, {})
+            # The logged models' own metrics: how the repetition ended.
+            own = {m[0]: m[1] for m in metrics if m[0] != Metric.WALL_SECONDS}
             if Tag.model_uri("actor") not in held:
-                self._emit(LogModel(key, "actor", mlp_tensors(event.actor), True))
+                self._emit(LogModel(key, "actor", mlp_tensors(event.actor), True, own))
             if event.critic is not None and Tag.model_uri("critic") not in held:
-                self._emit(LogModel(key, "critic", mlp_tensors(event.critic), False))
+                self._emit(LogModel(key, "critic", mlp_tensors(event.critic), False, own))
         self._emit(EndRun(key, "FINISHED"))
         self.open.discard(key)
         self.seconds += time.perf_counter() - started

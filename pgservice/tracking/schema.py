@@ -22,8 +22,15 @@ class Kind:
     STUDIES = (SWEEP, ABLATION)  # the parents `pgservice report` reads
 
 
+class ExperimentTag:
+    # What the MLflow UI reads to open an experiment as model training (not its GenAI mode).
+    KIND = "mlflow.experimentKind"
+    TRAINING = "custom_model_development"
+
+
 class Tag:
     PARENT = "mlflow.parentRunId"
+    DESCRIPTION = "mlflow.note.content"  # a run's description in the MLflow UI
     KIND = "pgservice.kind"
     COMMAND = "pgservice.command"
     SWEEP = "pgservice.sweep"  # on every run below a sweep: the sweep run's id
@@ -57,8 +64,18 @@ class VersionTag:
     """Tags on a registered model version: where it came from."""
 
     SWEEP = "sweep"
+    SWEEP_RUN_ID = "sweep_run_id"
     TRIAL_ID = "trial_id"
+    TRIAL_RUN_ID = "trial_run_id"
     REPETITION_RUN_ID = "repetition_run_id"
+    SET = "set"  # the hyperparameter set, as JSON
+
+
+class Alias:
+    """Aliases of a registered model's versions."""
+
+    BEST = "best"  # the best actor of the newest sweep that registered one
+    CONFIRMED = "confirmed"  # ... whose set then validated on every --confirm seed
 
 
 class Metric:

@@ -79,19 +79,24 @@ def check_reachable(tracking_uri: str, timeout: float = 5.0) -> None:
 
 
 def ensure_experiment(tracking_uri: str, name: str) -> str:
-    """The experiment's id, created (with artifacts under mlruns/ for sqlite) if missing."""
+    """The experiment's id, created (with artifacts under mlruns/ for sqlite) if missing, and
+    tagged as a model-training experiment (the MLflow UI then opens it as one)."""
     from mlflow import MlflowClient
+
+    from pgservice.tracking.schema import ExperimentTag
 
     client = MlflowClient(tracking_uri)
     exp = client.get_experiment_by_name(name)
-    if exp is not None:
-        if exp.lifecycle_stage == "deleted":
-            client.restore_experiment(exp.experiment_id)
-        return exp.experiment_id
-    try:
-        return client.create_experiment(name, artifact_location=artifact_location_for(tracking_uri, name))
-    except Exception:  # noqa: BLE001 - another process may have created it meanwhile
-        exp = client.get_experiment_by_name(name)
-        if exp is None:
-            raise
-        return exp.experiment_id
+    if exp is None:
+        try:
+            return client.create_experiment(name, artifact_location=artifact_location_for(tracking_uri, name),
+                                            tags={ExperimentTag.KIND: ExperimentTag.TRAINING})
+        except Exception:  # noqa: BLE001 - another process may have created it meanwhile
+            exp = client.get_experiment_by_name(name)
+            if exp is None:
+                raise
+    if exp.lifecycle_stage == "deleted":
+        client.restore_experiment(exp.experiment_id)
+    if ExperimentTag.KIND not in exp.tags:  # made by an older pgservice, or by hand
+        client.set_experiment_tag(exp.experiment_id, ExperimentTag.KIND, ExperimentTag.TRAINING)
+    return exp.experiment_id

@@ -4,17 +4,31 @@ calls run in the driver, with MLflow's client retries."""
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import os
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from pgservice.strict_json import json_safe
-from pgservice.tracking.schema import Artifact, Metric, Tag
+from pgservice.tracking.schema import Alias, Artifact, Metric, Tag
 from pgservice.tracking.store import ensure_experiment
+
+
+@contextlib.contextmanager
+def _quiet_prints() -> Iterator[None]:
+    """MLflow's own prints to stderr off, unless pgservice runs with --verbose."""
+    if os.environ.get("PGSERVICE_VERBOSE"):
+        yield
+        return
+    with contextlib.redirect_stderr(io.StringIO()):
+        yield
 
 
 def git_sha() -> str:
@@ -26,7 +40,7 @@ def git_sha() -> str:
 
 
 def create_sweep_run(tracking_uri: str, experiment: str, *, name: str, study: str, command: str,
-                     params: dict[str, Any]) -> str:
+                     params: dict[str, Any], description: str = "") -> str:
     """The sweep's (or ablation's) parent run, with its params, git SHA and command; its id."""
     from mlflow import MlflowClient
     from mlflow.entities import Param
@@ -35,6 +49,7 @@ def create_sweep_run(tracking_uri: str, experiment: str, *, name: str, study: st
     exp_id = ensure_experiment(tracking_uri, experiment)
     run = client.create_run(exp_id, run_name=f"{study}-{name}", tags={
         Tag.KIND: study, Tag.COMMAND: command, Tag.GIT_SHA: git_sha(), Tag.SWEEP_NAME: name,
+        **({Tag.DESCRIPTION: description} if description else {}),
     })
     client.log_batch(run.info.run_id, params=[Param(k, str(v)[:6000]) for k, v in params.items()])
     return run.info.run_id
@@ -98,14 +113,21 @@ class SweepRuns:
     def mark_orphaned(self, run_id: str) -> None:
         self.client.set_tag(run_id, Tag.ORPHANED, "a trial of a killed driver that the resumed sweep does not include")
 
-    def register_model(self, model_uri: str, name: str, tags: dict[str, str]) -> str:
-        """Register a logged model under name; tag the sweep run with name/version. The version."""
+    def register_model(self, model_uri: str, name: str, tags: dict[str, str], description: str) -> str:
+        """Register a logged model under name with its tags, description and the alias `best`;
+        tag the sweep run with name/version. The version."""
         import mlflow
 
         mlflow.set_tracking_uri(self.tracking_uri)
-        version = mlflow.register_model(model_uri, name, tags=tags)
+        with _quiet_prints():  # MLflow prints "Successfully registered model ..." itself
+            version = mlflow.register_model(model_uri, name, tags=tags)
+        self.client.update_model_version(name, version.version, description=description)
+        self.client.set_registered_model_alias(name, Alias.BEST, version.version)
         self.client.set_tag(self.sweep_run_id, Tag.REGISTERED_MODEL, f"{name}/{version.version}")
         return str(version.version)
+
+    def set_alias(self, name: str, alias: str, version: str) -> None:
+        self.client.set_registered_model_alias(name, alias, version)
 
     def model_uri(self, repetition_run_id: str, name: str = "actor") -> str | None:
         return self.client.get_run(repetition_run_id).data.tags.get(Tag.model_uri(name))

@@ -124,6 +124,11 @@ OTHER = [
     (["report", "--experiment", "no-such-experiment"], "no-such-experiment"),
     (["report", "--experiment", "populated", "--run-id", "0123456789abcdef"], "0123456789abcdef"),
     (["report", "--experiment", "populated", "--tracking-uri", "http://127.0.0.1:9"], "unreachable"),
+    (["tune", "--num-samples", "2", "--no-progress"], "needs --algo"),
+    (["tune", "--algo", "actor-critic", "--resume", "interrupted", "--no-progress"], "is a reinforce sweep"),
+    (["ui", "--tracking-uri", "http://127.0.0.1:9"], "unreachable"),
+    (["ui", "--tracking-uri", "postgresql+psycopg2://nobody@127.0.0.1:9/none"], "cannot reach the store"),
+    (["ui", "--port", "0"], "--port"),
 ]
 
 

@@ -130,6 +130,33 @@ def test_logged_models_load_and_play_a_batch(trained):
     assert total.min() >= 8
 
 
+def test_models_are_in_the_runs_experiment_with_params_and_validation_metrics(trained):
+    from mlflow import MlflowClient
+
+    cwd, out, proc = trained
+    client = MlflowClient(f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
+    exp = client.get_experiment_by_name("cli-test")
+    assert exp.tags["mlflow.experimentKind"] == "custom_model_development"  # the UI opens it as training
+    default = client.get_experiment_by_name("Default")
+    assert not client.search_logged_models(experiment_ids=[default.experiment_id])
+    models = client.search_logged_models(experiment_ids=[exp.experiment_id])
+    assert sorted(m.name for m in models) == ["actor", "actor", "critic", "critic"]
+    for rep in out["repetitions"]:
+        run = client.get_run(rep["mlflow_run_id"])
+        mine = [m for m in models if m.source_run_id == run.info.run_id]
+        assert {m.model_id for m in mine} == {o.model_id for o in run.outputs.model_outputs}  # linked to the run
+        for m in mine:
+            assert m.params["sigma"] == "0.0449" and m.params["repetition_seed"] == str(rep["seed"])
+            metrics = {x.key: x.value for x in m.metrics}
+            assert metrics["train_episodes"] == rep["train_episodes"]
+            if rep["validations"]:
+                assert metrics["validation_last"] == pytest.approx(rep["validations"][-1], rel=1e-6)
+        assert "seed" in run.info.run_name and "ac-full" in run.info.run_name  # named by what it is
+    # The console: no library start-up chatter, and where to look next.
+    assert "Creating initial MLflow database tables" not in proc.stdout + proc.stderr
+    assert "/#/experiments/" in proc.stdout and "pgservice ui" in proc.stdout
+
+
 def test_same_command_same_numbers(trained, tmp_path):
     cwd, out, _ = trained
     cfg = cwd / "fast.yaml"

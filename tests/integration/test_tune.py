@@ -118,6 +118,14 @@ def test_sweep_csv_artifact_and_registered_model(random_sweep, tmp_path):
     assert len(versions) == 1
     best_reps = {r["mlflow_run_id"] for r in out["trials"][0]["repetitions"]}
     assert versions[0].tags["repetition_run_id"] in best_reps
+    # The version says where it came from, and is the alias `best`.
+    best = out["trials"][0]
+    assert versions[0].tags["trial_id"] == best["trial_id"] and versions[0].tags["trial_run_id"] == best["mlflow_run_id"]
+    assert versions[0].tags["sweep_run_id"] == out["mlflow_sweep_run_id"]
+    assert json.loads(versions[0].tags["set"]) == best["params"]
+    assert best["trial_id"] in versions[0].description
+    assert client.get_model_version_by_alias(name, "best").version == versions[0].version
+    assert out["registered_model"]["aliases"] == ["best"]  # no --confirm: never `confirmed`
 
 
 def test_optuna_sweep(tmp_path):
