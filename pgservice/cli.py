@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 from pathlib import Path
 from typing import Any, Optional
@@ -17,6 +16,10 @@ import typer
 from rich.console import Console
 
 from pgservice.config_flags import config_values, field_help, with_config_flags
+from pgservice.console import next_steps as _next_steps
+from pgservice.console import print_report as _print_report
+from pgservice.console import quiet as _quiet
+from pgservice.console import resume_command as _resume_command
 from pgservice.engine.config import ALGOS, ConfigError, build_config, train_values_from_file
 from pgservice.paths import config_file, default_space_file, output_file, writable_dir
 
@@ -288,7 +291,7 @@ def ui(
     """Open the MLflow UI on the tracking store (the embedded one by default): starts `mlflow server`
     on 127.0.0.1 and prints its URL; for an http(s) tracking URI, prints that server's UI address."""
     from pgservice.tracking.store import resolve_tracking_uri
-    from pgservice.tracking.ui import check_server_ui, is_server, start_ui, ui_address
+    from pgservice.tracking.ui import check_server_ui, is_server, serve_ui, ui_address
 
     if not 0 < port < 65536:
         _fail(f"--port: {port} is not a port number")
@@ -297,54 +300,7 @@ def ui(
         check_server_ui(uri)
         print(f"MLflow UI of {uri}: {ui_address(uri)} (a server: nothing to start)")
         return
-    import signal
-
-    proc = start_ui(uri, host, port)
-    # SIGTERM (a service manager, a test) stops the server with it, as Ctrl-C does.
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
-    print(f"MLflow UI on {uri}: http://{host}:{port}  (Ctrl-C stops it)", flush=True)
-    try:
-        proc.wait()
-    except KeyboardInterrupt:
-        pass
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGTERM)
-            try:
-                proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                os.killpg(proc.pid, signal.SIGKILL)
-
-
-def _quiet(verbose: bool) -> None:
-    """Library start-up chatter (MLflow's database set-up, Ray's token line) off unless --verbose.
-    Set before MLflow is imported; Ray workers and the tracking writer inherit it."""
-    if verbose:
-        os.environ["PGSERVICE_VERBOSE"] = "1"
-        return
-    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
-
-
-def _resume_command(spec) -> str:
-    from pgservice.tracking.store import embedded_root
-
-    default = str((embedded_root().parent / "tune_results").resolve())
-    storage = "" if os.environ.get("PGSERVICE_STORAGE") or spec.storage == default else f" --storage {spec.storage}"
-    return f"pgservice tune --resume {spec.name}{storage}"
-
-
-def _next_steps(console, tracking_uri: str, run_id: str | None, what: str = "run") -> None:
-    from pgservice.tracking.ui import next_steps
-
-    if run_id:
-        for line in next_steps(tracking_uri, run_id, what):
-            console.print(line, soft_wrap=True)
-
-
-def _print_report(console, result) -> None:
-    console.print(f"report written to {result['dir']}/report.md ({result['json']}, {len(result['files'])} figures)")
-    for claim in result["data"].get("claims", []):
-        console.print(f"- {claim['words']}")
+    serve_ui(uri, host, port)
 
 
 def main() -> None:

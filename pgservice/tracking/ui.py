@@ -134,3 +134,23 @@ def check_server_ui(tracking_uri: str) -> None:
     from pgservice.tracking.store import check_reachable
 
     check_reachable(tracking_uri)
+
+
+def serve_ui(tracking_uri: str, host: str, port: int) -> None:
+    """Start the UI, print its URL, and keep it until Ctrl-C or SIGTERM (which stop the server too)."""
+    import signal
+
+    proc = start_ui(tracking_uri, host, port)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
+    print(f"MLflow UI on {tracking_uri}: http://{host}:{port}  (Ctrl-C stops it)", flush=True)
+    try:
+        proc.wait()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGTERM)
+            try:
+                proc.wait(timeout=20)
+            except subprocess.TimeoutExpired:
+                os.killpg(proc.pid, signal.SIGKILL)

@@ -23,7 +23,8 @@ ALLOWED = {
     "orchestration": {"engine", "tracking", "strict_json"},
     "paths": {"engine"},
     "config_flags": {"engine"},
-    "cli": {"engine", "tracking", "reporting", "orchestration", "strict_json", "paths", "config_flags"},
+    "console": {"tracking"},
+    "cli": {"engine", "tracking", "reporting", "orchestration", "strict_json", "paths", "config_flags", "console"},
     "__main__": {"cli"},
     "__init__": set(),
 }

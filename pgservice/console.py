@@ -1,0 +1,38 @@
+"""What commands print besides their tables: where to look next, and quiet libraries."""
+
+from __future__ import annotations
+
+import os
+
+
+def quiet(verbose: bool) -> None:
+    """Library start-up chatter (MLflow's database set-up, Ray's token line) off unless --verbose.
+    Set before MLflow is imported; Ray workers and the tracking writer inherit it."""
+    if verbose:
+        os.environ["PGSERVICE_VERBOSE"] = "1"
+        return
+    os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
+
+
+def resume_command(spec) -> str:
+    """The command that continues this sweep (--storage only where it is not the default)."""
+    from pgservice.tracking.store import embedded_root
+
+    default = str((embedded_root().parent / "tune_results").resolve())
+    storage = "" if os.environ.get("PGSERVICE_STORAGE") or spec.storage == default else f" --storage {spec.storage}"
+    return f"pgservice tune --resume {spec.name}{storage}"
+
+
+def next_steps(console, tracking_uri: str, run_id: str | None, what: str = "run") -> None:
+    """The run's URL in the MLflow UI and how to open the UI."""
+    from pgservice.tracking.ui import next_steps as lines
+
+    if run_id:
+        for line in lines(tracking_uri, run_id, what):
+            console.print(line, soft_wrap=True)
+
+
+def print_report(console, result) -> None:
+    console.print(f"report written to {result['dir']}/report.md ({result['json']}, {len(result['files'])} figures)")
+    for claim in result["data"].get("claims", []):
+        console.print(f"- {claim['words']}")
