@@ -49,6 +49,7 @@ class MlflowServer:
             except requests.RequestException:
                 pass
             time.sleep(0.5)
+        self.kill()  # a server that did not come up must not outlive the test that started it
         raise RuntimeError(f"mlflow server did not come up: {self.log.read_text()[-2000:]}")
 
     def kill(self) -> None:
