@@ -16,6 +16,10 @@ import typer
 from rich.console import Console
 
 from pgservice.config_flags import config_values, field_help, with_config_flags
+from pgservice.console import next_steps as _next_steps
+from pgservice.console import print_report as _print_report
+from pgservice.console import quiet as _quiet
+from pgservice.console import resume_command as _resume_command
 from pgservice.engine.config import ALGOS, ConfigError, build_config, train_values_from_file
 from pgservice.paths import config_file, default_space_file, output_file, writable_dir
 
@@ -61,9 +65,11 @@ def train(
     experiment: str = typer.Option("pgservice-train", help="MLflow experiment name"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live progress display"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic as MLflow models"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
     **values: Any,
 ) -> None:
     """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
+    _quiet(verbose)
     cfg = merged_config(config, config_values(values))
     output = output_file(output)
 
@@ -82,11 +88,12 @@ def train(
     if output is not None:
         output.write_text(json.dumps(summary, indent=2))
         console.print(f"summary written to {output}")
+    _next_steps(console, uri, summary["mlflow_parent_run_id"])
 
 
 @app.command()
 def tune(
-    algo: str = typer.Option(..., help="reinforce or actor-critic"),
+    algo: Optional[str] = typer.Option(None, help="reinforce or actor-critic (with --resume: the sweep's)"),
     search: str = typer.Option("random", help="random (the report's grids) or optuna (TPE)"),
     space: Optional[Path] = typer.Option(None, "--space", help="search-space YAML [tune_configs/<algo>.yaml]"),
     num_samples: int = typer.Option(10, "--num-samples", help="hyperparameter sets to try"),
@@ -112,9 +119,12 @@ def tune(
     output: Optional[Path] = typer.Option(None, help="write the sweep table JSON here"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Sweep hyperparameters on Ray Tune (random or Optuna), tracked as sweep -> trial -> repetition."""
     import datetime
+
+    _quiet(verbose)
 
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
@@ -124,8 +134,10 @@ def tune(
     from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
-    if algo not in ALGOS:
+    if algo is not None and algo not in ALGOS:
         _fail(f"--algo: {algo!r} is not one of {', '.join(ALGOS)}")
+    if algo is None and resume is None:
+        _fail("--algo: a new sweep needs --algo (reinforce or actor-critic); --resume NAME alone continues one")
     check_search(search)
     for flag, value, low in (("--num-samples", num_samples, 1), ("--repetitions", repetitions, 1),
                              ("--confirm", confirm, 0), ("--max-concurrent", max_concurrent, 1),
@@ -144,6 +156,8 @@ def tune(
         # Trial-side settings given again apply to the resumed trials (--max-failures is
         # Tune's, fixed when the sweep started).
         spec = SweepSpec.load(storage, resume, **trial_settings)
+        if algo is not None and algo != spec.algo:
+            _fail(f"--algo: the sweep {resume!r} is a {spec.algo} sweep, not {algo}; leave --algo out to resume it")
         check_reachable(spec.tracking_uri)
         check_ray_address(address)
         init_ray(address)
@@ -171,10 +185,12 @@ def tune(
     console = Console()
     console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
                   f"state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at {spec.tracking_uri}")
+    console.print(f"if it is interrupted, continue it with: {_resume_command(spec)}")
     run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
               console=console, output=output)
     if output is not None:
         console.print(f"sweep table written to {output}")
+    _next_steps(console, spec.tracking_uri, spec.sweep_run_id, "sweep")
 
 
 @app.command("reproduce-ablation")
@@ -192,9 +208,12 @@ def reproduce_ablation(
     max_concurrent: Optional[int] = typer.Option(None, "--max-concurrent", help="variants trained at once [cluster CPUs]"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Train the four ablation variants (report §3) as Tune trials, then write the report."""
     import datetime
+
+    _quiet(verbose)
 
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ablation import load_ablation
@@ -236,6 +255,7 @@ def reproduce_ablation(
 
     result = build_report(uri, experiment, out_dir, run_id=spec.sweep_run_id)
     _print_report(console, result)
+    _next_steps(console, uri, spec.sweep_run_id, "ablation")
 
 
 @app.command()
@@ -244,8 +264,10 @@ def report(
     run_id: Optional[str] = typer.Option(None, "--run-id", help="the sweep/ablation run [the newest]"),
     tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
     output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="report directory [reports/<experiment>/]"),
+    verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Build the report (tables, figures, claims tested) of a sweep or ablation from MLflow."""
+    _quiet(verbose)
     from pgservice.reporting.report import build_report
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
@@ -255,13 +277,30 @@ def report(
     check_reachable(uri)
     out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
     result = build_report(uri, experiment, out_dir, run_id=run_id)
-    _print_report(Console(), result)
+    console = Console()
+    _print_report(console, result)
+    _next_steps(console, uri, result["data"]["run_id"], "study")
 
 
-def _print_report(console, result) -> None:
-    console.print(f"report written to {result['dir']}/report.md ({result['json']}, {len(result['files'])} figures)")
-    for claim in result["data"].get("claims", []):
-        console.print(f"- {claim['words']}")
+@app.command()
+def ui(
+    tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
+    host: str = typer.Option("127.0.0.1", help="address to listen on"),
+    port: int = typer.Option(5000, help="port to listen on"),
+) -> None:
+    """Open the MLflow UI on the tracking store (the embedded one by default): starts `mlflow server`
+    on 127.0.0.1 and prints its URL; for an http(s) tracking URI, prints that server's UI address."""
+    from pgservice.tracking.store import resolve_tracking_uri
+    from pgservice.tracking.ui import check_server_ui, is_server, serve_ui, ui_address
+
+    if not 0 < port < 65536:
+        _fail(f"--port: {port} is not a port number")
+    uri = resolve_tracking_uri(tracking_uri)
+    if is_server(uri):
+        check_server_ui(uri)
+        print(f"MLflow UI of {uri}: {ui_address(uri)} (a server: nothing to start)")
+        return
+    serve_ui(uri, host, port)
 
 
 def main() -> None:
