@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import os
+import reprlib
 from pathlib import Path
-from typing import Any, Literal, get_args
+from typing import Annotated, Any, Literal, get_args
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -28,10 +30,15 @@ def one_line(err: BaseException, limit: int = 300) -> str:
     return " ".join(str(err).split())[:limit] or type(err).__name__
 
 
+SEED_MAX = 2**32 - 1  # every repetition's seed fits 32 bits (numpy, torch and Optuna take it)
+HIDDEN_LAYERS_MAX = 100  # the whole config is logged as MLflow params (6000 characters each)
+
+
 class TrainConfig(BaseModel):
     """Everything one hyperparameter set needs. Defaults are SPEC.md's."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # NaN and inf are refused in every float field: no protocol number means anything then.
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     algo: Algo = Field("reinforce", description="the algorithm")
     bootstrap: bool = Field(True, description="actor-critic: n-step bootstrapped targets")
@@ -43,7 +50,8 @@ class TrainConfig(BaseModel):
     anneal: float = Field(0.996, gt=0.0, le=1.0, description="epsilon: sigma <- eps*sigma per update")
     lr_actor: float = Field(1e-3, gt=0.0, description="Adam learning rate of the actor")
     lr_critic: float = Field(1e-3, gt=0.0, description="Adam learning rate of the critic")
-    hidden: tuple[int, ...] = Field((64,), description="hidden layer sizes (ReLU)")
+    hidden: tuple[Annotated[int, Field(ge=1)], ...] = Field(
+        (64,), min_length=1, max_length=HIDDEN_LAYERS_MAX, description="hidden layer sizes (ReLU)")
     truncation: Literal["bootstrap", "cut"] = Field(
         "bootstrap", description="n-step target at a time-limit truncation: bootstrap V(s_T) or cut"
     )
@@ -58,7 +66,7 @@ class TrainConfig(BaseModel):
     retrain_max: int = Field(100, ge=0, description="k at a validation score of 0")
     env: str = Field("CartPole-v1", description="Gymnasium id: Box observations, Discrete actions")
     repetitions: int = Field(5, ge=1, description="independent repetitions trained together")
-    seed: int = Field(0, ge=0, description="seed of the first repetition; others follow")
+    seed: int = Field(0, ge=0, le=SEED_MAX, description="seed of the first repetition; others follow")
     threads: int = Field(1, ge=1, description="CPU threads for torch and for numpy's BLAS")
 
     @model_validator(mode="before")
@@ -81,6 +89,9 @@ class TrainConfig(BaseModel):
         if self.algo == "actor-critic" and not (self.bootstrap or self.baseline):
             raise ValueError("actor-critic needs bootstrap or baseline (or both); with neither it is REINFORCE: "
                              "use algo reinforce")
+        if self.seed + self.repetitions - 1 > SEED_MAX:
+            raise ValueError(f"seed: the last repetition's seed, seed + repetitions - 1 = "
+                             f"{self.seed + self.repetitions - 1}, must be at most {SEED_MAX}")
         if self.validation_threshold == 0:
             raise ValueError("validation_threshold must not be 0: the retraining length k scales by it (SPEC.md)")
         return self
@@ -114,8 +125,20 @@ def format_validation_error(err: ValidationError, source: str = "config") -> str
     if first["type"] == "extra_forbidden":
         msg = "unknown field"
     got = first.get("input")
-    suffix = "" if first["type"] == "extra_forbidden" or isinstance(got, dict) else f" (got {got!r})"
+    suffix = "" if first["type"] == "extra_forbidden" or isinstance(got, dict) else f" (got {short_repr(got)})"
     return f"{source}: {loc}: {msg}{suffix}"
+
+
+_SHORT = reprlib.Repr()
+_SHORT.maxstring = _SHORT.maxother = 80
+_SHORT.maxlist = _SHORT.maxtuple = _SHORT.maxset = _SHORT.maxdict = 6
+_SHORT.maxlevel = 2
+_SHORT.maxlong = 40
+
+
+def short_repr(value: Any) -> str:
+    """A value for a one-line message: nested or long values cut (an input may be huge)."""
+    return _SHORT.repr(value)
 
 
 def build_config(values: dict[str, Any], source: str = "config") -> TrainConfig:
@@ -128,27 +151,113 @@ def build_config(values: dict[str, Any], source: str = "config") -> TrainConfig:
         raise ConfigError(f"{source}: {err}") from None
 
 
+MAX_FILE_BYTES = 1 << 20  # a config file is a few hundred bytes; more is not a config
+MAX_FILE_VALUES = 100_000  # scalars, lists and mappings after aliases are expanded
+MAX_FILE_DEPTH = 32  # nesting of lists and mappings
+
+
 def load_yaml(path: Path, fields: set[str] | None = None) -> dict[str, Any]:
-    """Read a YAML mapping, raising ConfigError on a missing or malformed file, or (with
+    """Read a YAML mapping, raising ConfigError on a missing, unreadable, oversized, non-UTF-8
+    or malformed file, on one whose aliases expand past MAX_FILE_VALUES values or nest past
+    MAX_FILE_DEPTH (a YAML "billion laughs"), on a mapping key that is not a string, or (with
     `fields`) on a top-level field outside that set."""
     try:
-        text = Path(path).read_text()
+        with open(path, "rb") as fh:
+            raw = fh.read(MAX_FILE_BYTES + 1)
     except OSError as err:
-        raise ConfigError(f"{path}: cannot read ({err.strerror})") from None
+        raise ConfigError(f"{path}: cannot read ({err.strerror or type(err).__name__})") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"{path}: larger than {MAX_FILE_BYTES // 1024} KiB: not a config file")
     try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: malformed YAML{where}") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start})") from None
+    data = _parse_yaml(text, path)
     if data is None:
         return {}
     if not isinstance(data, dict):
         raise ConfigError(f"{path}: expected a mapping of fields, got {type(data).__name__}")
+    _check_keys(data, path, "")
     unknown = sorted(set(data) - fields) if fields is not None else []
     if unknown:
         raise ConfigError(f"{path}: unknown top-level field {unknown[0]!r}")
     return data
+
+
+def _parse_yaml(text: str, path: Path) -> Any:
+    """yaml.safe_load, with the node graph checked before anything is built from it."""
+    loader = yaml.SafeLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_nodes(node, path)
+        return loader.construct_document(node)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}: malformed YAML{where}") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: nested deeper than {MAX_FILE_DEPTH} levels") from None
+    finally:
+        loader.dispose()
+
+
+def _check_nodes(root: yaml.Node, path: Path) -> None:
+    """Count the values the document expands to (an alias counts its whole target again) and
+    its depth, without building it; a recursive alias is refused."""
+    sizes: dict[int, tuple[int, int]] = {}  # id(node) -> (values, depth), each node counted once
+    open_nodes: set[int] = set()
+
+    def visit(node: yaml.Node, level: int) -> tuple[int, int]:
+        key = id(node)
+        if key in sizes:
+            return sizes[key]
+        if key in open_nodes:
+            raise ConfigError(f"{path}: a recursive alias (a value that contains itself)")
+        if level > MAX_FILE_DEPTH:
+            raise ConfigError(f"{path}: nested deeper than {MAX_FILE_DEPTH} levels")
+        if isinstance(node, yaml.ScalarNode):
+            children: list[yaml.Node] = []
+        elif isinstance(node, yaml.SequenceNode):
+            children = list(node.value)
+        else:
+            children = [part for pair in node.value for part in pair]
+        open_nodes.add(key)
+        count, depth = 1, 0
+        for child in children:
+            c, d = visit(child, level + 1)
+            count, depth = count + c, max(depth, d + 1)
+            if count > MAX_FILE_VALUES:
+                raise ConfigError(f"{path}: its aliases expand to more than {MAX_FILE_VALUES} values")
+        open_nodes.discard(key)
+        sizes[key] = (count, depth)
+        return count, depth
+
+    visit(root, 0)
+
+
+def _check_keys(data: Any, path: Path, where: str) -> None:
+    """Every mapping key in the file is a name (a string): `1: x` or `null: x` is not a field."""
+    if isinstance(data, dict):
+        for key, value in data.items():
+            if not isinstance(key, str):
+                inside = f" in {where}" if where else ""
+                raise ConfigError(f"{path}: key {short_repr(key)}{inside} is a {type(key).__name__}, not a name")
+            _check_keys(value, path, f"{where}.{key}" if where else key)
+    elif isinstance(data, list):
+        for i, value in enumerate(data):
+            _check_keys(value, path, f"{where}[{i}]")
+
+
+def section(data: dict[str, Any], name: str, path: Path | str) -> dict[str, Any]:
+    """A mapping section of a file (`fixed`, `selected`, ...): absent or empty is {}."""
+    part = data.get(name)
+    if part is None:
+        return {}
+    if not isinstance(part, dict):
+        raise ConfigError(f"{path}: '{name}' must be a mapping (got {type(part).__name__})")
+    return part
 
 
 # The top-level fields of a tune_configs search-space file (orchestration/space.py reads `space`).
@@ -168,9 +277,114 @@ def train_values_from_file(path: Path) -> dict[str, Any]:
     values: dict[str, Any] = {}
     if "algo" in data:
         values["algo"] = data["algo"]
-    for section in ("fixed", "selected"):
-        part = data.get(section) or {}
-        if not isinstance(part, dict):
-            raise ConfigError(f"{path}: '{section}' must be a mapping")
-        values.update(part)
+    for name in ("fixed", "selected"):
+        values.update(section(data, name, path))
     return values
+
+
+# -- what a config needs of the machine ---------------------------------------------------
+# The sizes of what the trainer holds at once, from engine/rollout.py and engine/trainer.py;
+# every episode is taken to run to the env's time limit (the worst case, reached once the
+# policy balances). The interpreter, torch and the tracking writer process are not counted.
+ROLLOUT_CAP = 512  # play()'s first buffer length in steps, doubled while episodes run on
+SYNC_ENV_BYTES = 8192  # one env inside a SyncVectorEnv (measured: 4.5-5.3 KiB, Acrobot, MountainCar)
+NATIVE_ENV_BYTES = 256  # one env of a native vector env (measured: 222 B, CartPole)
+UPDATE_CHUNK_ROWS = 8192  # trainer.UPDATE_CHUNK_ROWS
+
+
+def _steps(max_episode_steps: int | None) -> tuple[int, int]:
+    """(T, C): the longest episode, and the rollout buffer length play() grows to for it."""
+    t = max_episode_steps or ROLLOUT_CAP  # no time limit: at least the first buffer
+    cap = ROLLOUT_CAP
+    while cap < t:
+        cap *= 2
+    return t, cap
+
+
+def memory_estimate(config: TrainConfig, obs_dim: int, n_actions: int, max_episode_steps: int | None,
+                    native_vector_env: bool = False) -> dict[str, int]:
+    """Bytes the trainer of `config` holds at its peak, by part: 'networks' (weights, gradients
+    and Adam's two moments, each repetition's copy, and a checkpoint's clone), 'rollout'
+    (R*f envs for one update: the [R, f, T, obs_dim] float32 record with actions, rewards and
+    done flags, then the update's packed copies, float64 targets and index arrays),
+    'validation' (validation_episodes envs played at once, no record kept), 'envs' (the
+    vector envs of both sizes, kept for reuse). Rollout and validation never overlap."""
+    r = config.repetitions
+    f = min(config.update_every or 1, config.budget)
+    d = obs_dim
+    t, cap = _steps(max_episode_steps)
+    widths = [d, *config.hidden]
+    nets = [n_actions] + ([1] if config.uses_critic else [])
+    params = sum(sum((a + 1) * b for a, b in zip(widths, [*widths[1:], out])) for out in nets)
+    networks = 5 * 4 * r * params  # float32: weights, gradient, exp_avg, exp_avg_sq, a clone
+    n = r * f
+    hidden = sum(config.hidden)
+    record = n * (cap + 1) * (4 * (d + 1) + 8 + 4 + 2)  # obs with a ones column, actions, rewards, done flags
+    # _update: a contiguous copy of obs, its packed gather and the padded packed copy (12 d),
+    # index arrays (nonzero, positions: ~7 int64), float64 returns and targets (~8 arrays),
+    # packed actions, weights, targets and the valid mask (~28), the critic's V over every state.
+    per_step = 12 * d + 7 * 8 + 8 * 8 + 28 + (8 + 8 * max(config.hidden) if config.uses_critic else 0)
+    chunk = UPDATE_CHUNK_ROWS * hidden * 4 * 4 * len(nets)  # activations kept for backward, per chunk
+    rollout = record + n * t * per_step + chunk + n * hidden * 4 * 2
+    v = config.validation_episodes
+    validation = v * cap * (4 + 2) + v * t * (1 + 8 + 4) + v * (4 * (d + 1) + 8) + v * hidden * 4 * 2
+    per_env = NATIVE_ENV_BYTES if native_vector_env else SYNC_ENV_BYTES
+    return {"networks": networks, "rollout": rollout, "validation": validation, "envs": (n + v) * per_env}
+
+
+def machine_memory() -> int | None:
+    """This machine's memory in bytes: physical RAM, or a cgroup's limit when lower."""
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        total = None
+    for limit_file in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
+        try:
+            text = Path(limit_file).read_text().strip()
+        except OSError:
+            continue
+        if text.isdigit() and (total is None or int(text) < total):
+            total = int(text)
+    return total
+
+
+def machine_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def gib(n: float) -> str:
+    if n >= 1 << 40:
+        return f"{n / (1 << 40):,.1f} TiB"
+    return f"{n / (1 << 30):.1f} GiB"
+
+
+# Which fields drive each part, for the message.
+_PART_FIELDS = {"networks": "repetitions x hidden", "rollout": "repetitions x update_every",
+                "validation": "validation_episodes", "envs": "repetitions x update_every + validation_episodes"}
+
+
+def check_resources(config: TrainConfig, env: Any, source: str = "config", at_once: int = 1) -> None:
+    """Refuse, before any work, a config whose trainer cannot fit this machine: its estimated
+    peak memory (memory_estimate; `at_once` trainers side by side, e.g. a local Ray's
+    concurrent trials) beyond the machine's memory, or more threads than it has CPUs.
+    `env` is an engine.envs.EnvInfo. Time is never a reason: a long run is the user's choice."""
+    cpus = machine_cpus()
+    if config.threads > cpus:
+        raise ConfigError(f"{source}: threads: {config.threads} is more than this machine's {cpus} CPUs")
+    parts = memory_estimate(config, env.obs_dim, env.n_actions, env.max_episode_steps,
+                            getattr(env, "native_vector_env", False))
+    total = (parts["networks"] + max(parts["rollout"], parts["validation"]) + parts["envs"]) * at_once
+    have = machine_memory()
+    if have is None or total <= have:
+        return
+    big = max(parts, key=parts.get)
+    steps = env.max_episode_steps or f"at least {ROLLOUT_CAP}"
+    times = f" x {at_once} trials at once" if at_once > 1 else ""
+    raise ConfigError(
+        f"{source}: {_PART_FIELDS[big]} too large: an estimated {gib(total)} of memory{times} "
+        f"(repetitions={config.repetitions}, update_every={config.update_every}, "
+        f"validation_episodes={config.validation_episodes}, hidden={short_repr(config.hidden)}, "
+        f"{steps} steps per episode), more than this machine's {gib(have)}")

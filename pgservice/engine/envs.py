@@ -16,6 +16,7 @@ class EnvInfo:
     obs_dim: int
     n_actions: int
     max_episode_steps: int | None
+    native_vector_env: bool = False  # gym.make_vec uses the env's own vector class (CartPole), not SyncVectorEnv
 
 
 def describe_env(env_id: str) -> EnvInfo:
@@ -37,7 +38,8 @@ def describe_env(env_id: str) -> EnvInfo:
         raise ConfigError(f"env: {env_id!r} has a {kind} action space; pgservice needs Discrete")
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
         raise ConfigError(f"env: {env_id!r} needs a flat Box observation space")
-    return EnvInfo(env_id, int(obs_space.shape[0]), int(act_space.n), spec.max_episode_steps)
+    return EnvInfo(env_id, int(obs_space.shape[0]), int(act_space.n), spec.max_episode_steps,
+                   spec.vector_entry_point is not None)
 
 
 class VectorEnvPool:
