@@ -17,7 +17,7 @@ from rich.console import Console
 
 from pgservice.config_flags import config_values, field_help, with_config_flags
 from pgservice.engine.config import ALGOS, ConfigError, build_config, train_values_from_file
-from pgservice.paths import config_file, default_space_file, output_file, writable_dir
+from pgservice.paths import config_file, default_space_file, experiment_name, output_file, writable_dir
 
 app = typer.Typer(
     add_completion=False,
@@ -65,12 +65,15 @@ def train(
 ) -> None:
     """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
     cfg = merged_config(config, config_values(values))
+    experiment_name(experiment)
     output = output_file(output)
 
+    from pgservice.engine.config import check_resources
     from pgservice.engine.envs import describe_env
     from pgservice.tracking.store import check_reachable, resolve_tracking_uri
 
     env_info = describe_env(cfg.env)
+    check_resources(cfg, env_info)
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
 
@@ -116,11 +119,12 @@ def tune(
     """Sweep hyperparameters on Ray Tune (random or Optuna), tracked as sweep -> trial -> repetition."""
     import datetime
 
+    from pgservice.engine.config import machine_cpus
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
     from pgservice.orchestration.search import check_search
-    from pgservice.orchestration.space import load_space, point_to_config
-    from pgservice.orchestration.spec import SweepSpec
+    from pgservice.orchestration.space import check_space_resources, load_space, point_to_config
+    from pgservice.orchestration.spec import SweepSpec, sweep_name
     from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
@@ -154,6 +158,13 @@ def tune(
         first = {d.name: d.values[0] for d in sp.dimensions}
         cfg = point_to_config(sp, first, {**overrides, "repetitions": repetitions, "seed": seed})
         describe_env(cfg.env)
+        if name is not None:
+            sweep_name(name, "--name")
+        if experiment is not None:
+            experiment_name(experiment)
+        # the largest trial x the trials a local Ray runs at once (one CPU each) must fit this machine
+        at_once = None if address else min(max_concurrent or machine_cpus(), num_samples)
+        check_space_resources(sp, {**overrides, "repetitions": repetitions, "seed": seed}, at_once, confirm)
         uri = resolve_tracking_uri(tracking_uri)
         check_reachable(uri)
         check_ray_address(address)
@@ -196,9 +207,10 @@ def reproduce_ablation(
     """Train the four ablation variants (report §3) as Tune trials, then write the report."""
     import datetime
 
-    from pgservice.engine.envs import describe_env
-    from pgservice.orchestration.ablation import load_ablation
+    from pgservice.engine.config import machine_cpus
+    from pgservice.orchestration.ablation import check_plan_resources, load_ablation
     from pgservice.orchestration.ray_cluster import check_ray_address
+    from pgservice.orchestration.spec import sweep_name
     from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.schema import Kind
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
@@ -209,9 +221,11 @@ def reproduce_ablation(
     if reps < 1:
         _fail(f"--repetitions: must be at least 1 (got {reps})")
     overrides = {k: v for k, v in {"budget": budget}.items() if v is not None}
-    for variant in plan.variants:
-        cfg = plan.config(variant, {**overrides, "repetitions": reps, "seed": seed})
-    describe_env(cfg.env)
+    experiment_name(experiment)
+    if name is not None:
+        sweep_name(name, "--name")
+    at_once = None if address else min(max_concurrent or machine_cpus(), len(plan.variants))
+    check_plan_resources(plan, {**overrides, "repetitions": reps, "seed": seed}, at_once)  # envs, memory
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
     check_ray_address(address)
@@ -249,6 +263,7 @@ def report(
     from pgservice.reporting.report import build_report
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
+    experiment_name(experiment)
     uri = resolve_tracking_uri(tracking_uri)
     if tracking_uri is None and not (embedded_root() / "mlflow.db").exists():
         _fail(f"--experiment: no MLflow store at {embedded_root()} (pass --tracking-uri)")

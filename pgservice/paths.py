@@ -59,3 +59,29 @@ def config_file(name: str, flag: str = "--config") -> Path:
 
 def default_space_file(algo: str) -> Path:
     return config_file("reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml", flag="--space")
+
+
+# -- names that become paths -----------------------------------------------------------------
+# A sweep or ablation name (--name, --resume) is one directory under --storage
+# (orchestration/spec.py: sweep_name); an MLflow experiment name is a directory under the embedded store's artifacts/ and under reports/
+# (the default --output-dir). Neither may reach outside its directory.
+EXPERIMENT_MAX = 256  # MLflow's experiments.name column
+
+
+def experiment_name(name: str, flag: str = "--experiment") -> str:
+    """An MLflow experiment name: any text, but as a path (the store's artifacts/<name>,
+    reports/<name>) it must stay inside: no empty, '.' or '..' part, no leading '/', no
+    control characters, valid UTF-8."""
+    if not name or not name.strip():
+        raise ConfigError(f"{flag}: must not be empty")
+    if len(name) > EXPERIMENT_MAX:
+        raise ConfigError(f"{flag}: longer than {EXPERIMENT_MAX} characters")
+    if any(ord(c) < 32 or ord(c) == 127 or 0xD800 <= ord(c) <= 0xDFFF for c in name):
+        raise ConfigError(f"{flag}: {name!r} holds control characters or bytes that are not UTF-8")
+    parts = name.split("/")
+    if name.startswith("/") or any(p.strip() in ("", ".", "..") for p in parts):
+        raise ConfigError(f"{flag}: {name!r} would be a path outside its directory (artifacts/, reports/): "
+                          "no empty, '.' or '..' parts and no leading '/'")
+    if any(len(p.encode()) > 255 for p in parts):
+        raise ConfigError(f"{flag}: a part of {name!r} is longer than a file name may be (255 bytes)")
+    return name

@@ -75,7 +75,7 @@ class TrainConfig(BaseModel):
         if not isinstance(data, dict):
             return data
         algo = data.get("algo", "reinforce")
-        selected = SELECTED_SETS.get(algo, {})
+        selected = SELECTED_SETS.get(algo, {}) if isinstance(algo, str) else {}  # a bad algo: its own error
         filled = dict(data)
         for key, value in selected.items():
             if filled.get(key) is None:
@@ -243,7 +243,7 @@ def _check_keys(data: Any, path: Path, where: str) -> None:
         for key, value in data.items():
             if not isinstance(key, str):
                 inside = f" in {where}" if where else ""
-                raise ConfigError(f"{path}: key {short_repr(key)}{inside} is a {type(key).__name__}, not a name")
+                raise ConfigError(f"{path}: key {short_repr(key)}{inside} is not a name ({type(key).__name__})")
             _check_keys(value, path, f"{where}.{key}" if where else key)
     elif isinstance(data, list):
         for i, value in enumerate(data):
@@ -357,34 +357,40 @@ def machine_cpus() -> int:
 
 def gib(n: float) -> str:
     if n >= 1 << 40:
-        return f"{n / (1 << 40):,.1f} TiB"
+        return f"{n / (1 << 40):.3g} TiB"
     return f"{n / (1 << 30):.1f} GiB"
 
 
-# Which fields drive each part, for the message.
-_PART_FIELDS = {"networks": "repetitions x hidden", "rollout": "repetitions x update_every",
-                "validation": "validation_episodes", "envs": "repetitions x update_every + validation_episodes"}
+SIZE_FIELDS = ("repetitions", "update_every", "validation_episodes", "hidden")  # what memory_estimate grows with
 
 
 def check_resources(config: TrainConfig, env: Any, source: str = "config", at_once: int = 1) -> None:
     """Refuse, before any work, a config whose trainer cannot fit this machine: its estimated
     peak memory (memory_estimate; `at_once` trainers side by side, e.g. a local Ray's
     concurrent trials) beyond the machine's memory, or more threads than it has CPUs.
-    `env` is an engine.envs.EnvInfo. Time is never a reason: a long run is the user's choice."""
+    `env` is an engine.envs.EnvInfo. Time is never a reason: a long run is the user's choice.
+    The message names the size field whose default would shrink the estimate most."""
     cpus = machine_cpus()
     if config.threads > cpus:
         raise ConfigError(f"{source}: threads: {config.threads} is more than this machine's {cpus} CPUs")
-    parts = memory_estimate(config, env.obs_dim, env.n_actions, env.max_episode_steps,
-                            getattr(env, "native_vector_env", False))
-    total = (parts["networks"] + max(parts["rollout"], parts["validation"]) + parts["envs"]) * at_once
     have = machine_memory()
-    if have is None or total <= have:
+
+    def total(cfg: TrainConfig) -> int:
+        parts = memory_estimate(cfg, env.obs_dim, env.n_actions, env.max_episode_steps,
+                                getattr(env, "native_vector_env", False))
+        return (parts["networks"] + max(parts["rollout"], parts["validation"]) + parts["envs"]) * at_once
+
+    need = total(config)
+    if have is None or need <= have:
         return
-    big = max(parts, key=parts.get)
+    defaults = {name: TrainConfig.model_fields[name].default for name in SIZE_FIELDS}
+    defaults["update_every"] = SELECTED_SETS[config.algo]["update_every"]
+    field = min(SIZE_FIELDS, key=lambda name: total(config.model_copy(update={name: defaults[name]})))
+    what = {"repetitions": f"{config.repetitions} repetitions x {config.update_every} episodes per update",
+            "update_every": f"{config.update_every} episodes per update x {config.repetitions} repetitions",
+            "validation_episodes": f"{config.validation_episodes} episodes played at once",
+            "hidden": f"layers {short_repr(config.hidden)} x {config.repetitions} repetitions"}[field]
     steps = env.max_episode_steps or f"at least {ROLLOUT_CAP}"
-    times = f" x {at_once} trials at once" if at_once > 1 else ""
-    raise ConfigError(
-        f"{source}: {_PART_FIELDS[big]} too large: an estimated {gib(total)} of memory{times} "
-        f"(repetitions={config.repetitions}, update_every={config.update_every}, "
-        f"validation_episodes={config.validation_episodes}, hidden={short_repr(config.hidden)}, "
-        f"{steps} steps per episode), more than this machine's {gib(have)}")
+    times = f", {at_once} trials at once" if at_once > 1 else ""
+    raise ConfigError(f"{source}: {field}: {what} need an estimated {gib(need)} of memory ({steps} steps per "
+                      f"episode{times}), more than this machine's {gib(have)}")

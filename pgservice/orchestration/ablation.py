@@ -6,13 +6,23 @@ trial of a grid over the names, so the ablation is tracked and resumable like an
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import ConfigError, TrainConfig, build_config, load_yaml
+from pgservice.engine.config import (
+    ConfigError,
+    TrainConfig,
+    build_config,
+    check_resources,
+    load_yaml,
+    section,
+    short_repr,
+)
 
 PLAN_FILE_KEYS = frozenset({"repetitions", "fixed", "variants"})
+VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 
 
 @dataclass
@@ -34,16 +44,32 @@ def load_ablation(path: Path) -> AblationPlan:
     variants = data.get("variants")
     if not isinstance(variants, dict) or not variants:
         raise ConfigError(f"{src}: 'variants' is empty: name at least one variant")
-    fixed = data.get("fixed") or {}
-    if not isinstance(fixed, dict):
-        raise ConfigError(f"{src}: 'fixed' must be a mapping")
+    fixed = section(data, "fixed", src)
     reps = data.get("repetitions", 20)
-    if not isinstance(reps, int) or reps < 1:
+    if not isinstance(reps, int) or isinstance(reps, bool) or reps < 1:
         raise ConfigError(f"{src}: repetitions must be a positive integer (got {reps!r})")
     plan = AblationPlan(reps, dict(fixed), {}, src)
     for name, values in variants.items():
+        if not VARIANT_NAME.fullmatch(name):
+            raise ConfigError(f"{src}: variants.{short_repr(name)}: a variant name is letters, digits, '.', '_' "
+                              "and '-' (it names trials and runs)")
         if not isinstance(values, dict):
             raise ConfigError(f"{src}: variants.{name} must be a mapping of config fields")
         plan.variants[str(name)] = dict(values)
         plan.config(str(name))  # validates
     return plan
+
+
+def check_plan_resources(plan: AblationPlan, overrides: dict[str, Any], at_once: int | None = 1) -> None:
+    """Before an ablation starts: every variant's env exists with the right spaces and its
+    trainer (`at_once` side by side, the most a local Ray runs together) fits this machine
+    (check_resources; at_once None: the trials run on a cluster, only the envs are checked)."""
+    from pgservice.engine.envs import describe_env
+
+    for variant in plan.variants:
+        cfg = plan.config(variant, overrides)
+        info = describe_env(cfg.env)
+        if at_once is None:
+            continue
+        check_resources(cfg, info, source=f"{plan.source}: {variant}",
+                        at_once=min(at_once, len(plan.variants)))

@@ -16,11 +16,22 @@ from __future__ import annotations
 
 import itertools
 import math
+import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import ALGOS, SPACE_FILE_KEYS, ConfigError, TrainConfig, build_config, load_yaml
+from pgservice.engine.config import (
+    ALGOS,
+    SPACE_FILE_KEYS,
+    ConfigError,
+    TrainConfig,
+    build_config,
+    check_resources,
+    load_yaml,
+    memory_estimate,
+    section,
+)
 from pgservice.strict_json import plain
 
 DISTRIBUTIONS = ("grid", "uniform", "loguniform", "randint")
@@ -55,12 +66,9 @@ def load_space(path: Path, algo: str | None = None) -> SearchSpace:
     algo = algo or file_algo
     if algo not in ALGOS:
         raise ConfigError(f"{src}: algo must be {' or '.join(ALGOS)} (got {algo!r})")
-    fixed = data.get("fixed") or {}
-    selected = data.get("selected") or {}
+    fixed = section(data, "fixed", src)
+    selected = section(data, "selected", src)
     raw = data.get("space")
-    for name, part in (("fixed", fixed), ("selected", selected)):
-        if not isinstance(part, dict):
-            raise ConfigError(f"{src}: '{name}' must be a mapping")
     if not isinstance(raw, dict) or not raw:
         raise ConfigError(f"{src}: 'space' is empty: name at least one field to search")
     fields = set(TrainConfig.model_fields)
@@ -85,6 +93,11 @@ def load_space(path: Path, algo: str | None = None) -> SearchSpace:
                 raise ConfigError(f"{where}: low must be below high (got {values})")
             if distribution == "loguniform" and values[0] <= 0:
                 raise ConfigError(f"{where}: loguniform needs low > 0")
+            if distribution != "randint" and not _is_float_field(name):
+                raise ConfigError(f"{where}: {distribution} samples fractions, and {name} is not a float field "
+                                  "(use randint or grid)")
+            if distribution == "randint" and not all(isinstance(v, int) and abs(v) < 2**63 for v in values):
+                raise ConfigError(f"{where}: randint needs integer bounds within 64 bits (got {values})")
             probe = [values[0], values[1] - (1 if distribution == "randint" else 0)]
         else:
             probe = values
@@ -94,6 +107,11 @@ def load_space(path: Path, algo: str | None = None) -> SearchSpace:
     build_config({"algo": algo, **fixed}, source=f"{src}: fixed")
     _probe_grid_points(src, algo, {**fixed, **selected}, [d for d in dims if d.distribution == "grid"])
     return SearchSpace(algo=algo, fixed=dict(fixed), dimensions=dims, selected=dict(selected), source=src)
+
+
+def _is_float_field(name: str) -> bool:
+    annotation = TrainConfig.model_fields[name].annotation
+    return annotation is float or float in typing.get_args(annotation)
 
 
 GRID_POINTS_PROBED = 4096  # grids up to this many points are checked point by point
@@ -116,3 +134,41 @@ def point_to_config(space: SearchSpace, point: dict[str, Any], overrides: dict[s
     values = {"algo": space.algo, **space.fixed, **{k: plain(v) for k, v in point.items()}, **(overrides or {})}
     return build_config(values, source="trial")
 
+
+
+def largest_config(space: SearchSpace, overrides: dict[str, Any], source: str = "trial") -> TrainConfig:
+    """The space's point that needs the most memory (memory_estimate grows with every size
+    field): each dimension at the probe value of the largest estimate, taken together. The
+    point is validated field by field only (a combination need not be a valid config)."""
+    base = {"algo": space.algo, **space.fixed, **space.selected}
+    cfg = build_config({**base, **overrides}, source=source)
+    worst: dict[str, Any] = {}
+    for d in space.dimensions:
+        probes = list(d.values) if d.distribution == "grid" else [d.values[0], d.values[1] - (d.distribution == "randint")]
+        configs = [build_config({**base, d.name: plain(v), **overrides}, source=f"{source}: {d.name}") for v in probes]
+        pick = max(configs, key=lambda c: sum(memory_estimate(c, 4, 2, 500).values()))
+        worst[d.name] = getattr(pick, d.name)
+    return cfg.model_copy(update={k: v for k, v in worst.items() if k not in overrides})
+
+
+def check_space_resources(space: SearchSpace, overrides: dict[str, Any], at_once: int | None = 1,
+                          confirm: int = 0) -> None:
+    """Before a sweep starts: every env the space names exists with the right spaces, and its
+    largest trial (`at_once` side by side) and, with --confirm N, the winner retrained on N
+    fresh seeds fit this machine (check_resources; at_once None: trials run elsewhere, on a
+    cluster, and only the envs and seeds are checked); the confirm seeds must be valid."""
+    from pgservice.engine.envs import describe_env
+
+    cfg = largest_config(space, overrides)
+    envs = next((list(d.values) for d in space.dimensions if d.name == "env"), [cfg.env])
+    confirm_cfg = None
+    if confirm:
+        again = {**overrides, "repetitions": confirm, "seed": overrides.get("seed", 0) + overrides.get("repetitions", 1)}
+        confirm_cfg = largest_config(space, again, source="--confirm")
+    for env_id in envs:
+        info = describe_env(env_id)
+        if at_once is None:
+            continue
+        check_resources(cfg.model_copy(update={"env": env_id}), info, source="trial", at_once=at_once)
+        if confirm_cfg is not None:
+            check_resources(confirm_cfg.model_copy(update={"env": env_id}), info, source="--confirm")

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,18 @@ from pgservice.tracking.retry import RETRY_SECONDS
 from pgservice.tracking.schema import Kind
 
 SWEEP_FILE = "pgservice_sweep.json"
+SWEEP_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+def sweep_name(name: str, flag: str = "--name") -> str:
+    """A sweep's or ablation's name (--name, --resume): one directory under --storage, so
+    letters, digits, '.', '_' and '-'; never '..', '/', an absolute path or empty."""
+    if not name:
+        raise ConfigError(f"{flag}: must not be empty")
+    if not SWEEP_NAME.fullmatch(name):
+        raise ConfigError(f"{flag}: {name!r} is not a sweep name: use letters, digits, '.', '_' and '-' "
+                          "(at most 128, not starting with '.' or '-'); it is a directory under --storage")
+    return name
 
 
 @dataclass
@@ -86,6 +99,7 @@ class SweepSpec:
     def load(cls, storage: Path, name: str, **given: Any) -> SweepSpec:
         """The spec of the sweep `name` in storage, found where it is now (a sweep directory may
         have been moved), with trial-side settings given again on the command line."""
+        sweep_name(name, "--resume")
         path = storage / name / SWEEP_FILE
         if not path.exists():
             raise ConfigError(f"--resume: no sweep named {name!r} in {storage}")
