@@ -186,8 +186,9 @@ def load_yaml(path: Path, fields: set[str] | None = None) -> dict[str, Any]:
 
 def _parse_yaml(text: str, path: Path) -> Any:
     """yaml.safe_load, with the node graph checked before anything is built from it."""
-    loader = yaml.SafeLoader(text)
+    loader = None
     try:
+        loader = yaml.SafeLoader(text)  # the reader checks the characters here already
         node = loader.get_single_node()
         if node is None:
             return None
@@ -200,7 +201,8 @@ def _parse_yaml(text: str, path: Path) -> Any:
     except RecursionError:
         raise ConfigError(f"{path}: nested deeper than {MAX_FILE_DEPTH} levels") from None
     finally:
-        loader.dispose()
+        if loader is not None:
+            loader.dispose()
 
 
 def _check_nodes(root: yaml.Node, path: Path) -> None:
