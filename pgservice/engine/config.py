@@ -31,6 +31,8 @@ def one_line(err: BaseException, limit: int = 300) -> str:
 
 
 SEED_MAX = 2**32 - 1  # every repetition's seed fits 32 bits (numpy, torch and Optuna take it)
+INT_MAX = 2**53  # every integer field: exact as a float64 (MLflow's metrics), safe in numpy's int64 arithmetic
+THRESHOLD_MIN = 1e-6  # |validation_threshold|: k scales by 1/|t| (SPEC.md), which must stay finite
 HIDDEN_LAYERS_MAX = 100  # the whole config is logged as MLflow params (6000 characters each)
 
 
@@ -92,8 +94,15 @@ class TrainConfig(BaseModel):
         if self.seed + self.repetitions - 1 > SEED_MAX:
             raise ValueError(f"seed: the last repetition's seed, seed + repetitions - 1 = "
                              f"{self.seed + self.repetitions - 1}, must be at most {SEED_MAX}")
+        for name, info in type(self).model_fields.items():
+            value = getattr(self, name)
+            if (info.annotation is int or int in get_args(info.annotation)) and value is not None and value > INT_MAX:
+                raise ValueError(f"{name}: must be at most 2**53 = {INT_MAX} (got {short_repr(value)})")
         if self.validation_threshold == 0:
             raise ValueError("validation_threshold must not be 0: the retraining length k scales by it (SPEC.md)")
+        if abs(self.validation_threshold) < THRESHOLD_MIN:
+            raise ValueError(f"validation_threshold: |t| must be at least {THRESHOLD_MIN}: the retraining length k "
+                             "scales by 1/|t| (SPEC.md)")
         return self
 
     @property
