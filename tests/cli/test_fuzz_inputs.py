@@ -41,8 +41,10 @@ from typing import Any, Literal
 
 import pytest
 import yaml
-from hypothesis import HealthCheck, event, given, seed, settings
+from hypothesis import HealthCheck, given, seed, settings
+from hypothesis import event as hypothesis_event
 from hypothesis import strategies as st
+from hypothesis.control import currently_in_test_context
 
 from pgservice.engine.config import ALGOS, SPACE_FILE_KEYS, TrainConfig
 from pgservice.orchestration.ablation import PLAN_FILE_KEYS
@@ -434,6 +436,12 @@ def short_run(config: TrainConfig) -> None:
     assert all(r.status in ("solved", "failed") for r in results)
 
 
+def event(text: str) -> None:
+    """Hypothesis's statistics of outcomes (the explicit cases run outside a Hypothesis test)."""
+    if currently_in_test_context():
+        hypothesis_event(text)
+
+
 def _what(line: str) -> str:
     """The kind of refusal, for Hypothesis's statistics: the first word after the file or flag."""
     text = line.split(": error: ", 1)[-1]
@@ -727,3 +735,24 @@ def test_generators_cover_every_field_and_flag():
         assert "--experiment" in opts or command == "train" and "--experiment" in opts
     assert {f.name for f in command_flags("train")} >= set(TrainConfig.model_fields)
     assert REPO.exists()
+
+
+def test_tune_in_a_real_process_writes_only_where_the_readme_says(tmp_path):
+    """One accepted sweep end to end, with names that are legal but unusual, in a scratch
+    $HOME: every file it leaves is under PGSERVICE_HOME (the store, --storage, --output) or
+    Ray's token directory ~/.ray (Ray's session directory is /tmp/ray, outside this check)."""
+    home, user = tmp_path / "home", tmp_path / "user"
+    home.mkdir()
+    user.mkdir()
+    (home / "space.yaml").write_text("algo: reinforce\nfixed: {criterion: 10.0, criterion_window: 5}\n"
+                                     "space: {sigma: {grid: [0.05]}, hidden: {grid: [[8]]}}\n")
+    proc = run_cli(["tune", "--algo", "reinforce", "--space", "space.yaml", "--num-samples", "1", "--repetitions", "1",
+                    "--budget", "100", "--validation-episodes", "5", "--name", "fz.1_a-B", "--experiment",
+                    "team/fuzz x", "--no-progress", "--no-log-models", "--output", "out.json"], home, timeout=600,
+                   env={"HOME": str(user)})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert (home / "tune_results" / "fz.1_a-B" / "pgservice_sweep.json").exists()
+    assert (home / "mlruns" / "artifacts" / "team" / "fuzz x").is_dir()
+    stray = sorted(str(p.relative_to(tmp_path)) for p in user.rglob("*")
+                   if p.is_file() and not p.relative_to(user).parts[0] == ".ray")
+    assert not stray, stray
