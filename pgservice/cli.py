@@ -292,8 +292,8 @@ def main() -> None:
     prefix = f"pgservice {command}".strip()
     try:
         app(standalone_mode=False)
-    except ConfigError as err:
-        print(f"{prefix}: error: {err}", file=sys.stderr)
+    except ConfigError as err:  # one line, whatever the message quotes (a name with a CR in it)
+        print(f"{prefix}: error: {' '.join(str(err).split())}", file=sys.stderr)
         sys.exit(2)
     except TrackingError as err:  # MLflow could not take the writes (see README: reliability)
         print(f"{prefix}: error: {err}", file=sys.stderr)
@@ -301,7 +301,7 @@ def main() -> None:
     except click_exceptions.NoArgsIsHelpError:
         sys.exit(0)
     except click_exceptions.UsageError as err:
-        message = err.format_message().replace("\n", " ")
+        message = " ".join(err.format_message().split())
         print(f"{prefix}: error: {message}", file=sys.stderr)
         sys.exit(2)
     except (typer.Exit, click_exceptions.ClickException) as err:

@@ -41,7 +41,7 @@ from typing import Any, Literal
 
 import pytest
 import yaml
-from hypothesis import HealthCheck, given, seed, settings
+from hypothesis import HealthCheck, example, given, seed, settings
 from hypothesis import event as hypothesis_event
 from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
@@ -75,7 +75,7 @@ def fuzz(name: str):
 ODD_TEXT = st.text(alphabet=st.characters(exclude_categories=("Cs",), exclude_characters="\x00"), max_size=12)
 PATHLIKE = st.sampled_from(["", ".", "..", "../escape", "../../escape", "a/b", "/", "/tmp", "//", "a/../..",
                             "-", "--", " ", "~", "~/x", "x\\y", "\u202e", "\udcff", "nul\u2400", "CON",
-                            "%2e%2e", "a" * 300])
+                            "%2e%2e", "a" * 300, "a\nb", "\r", "x\u2028y"])
 JUNK = st.one_of(st.sampled_from(["", "abc", "1e3", "0x10", "1,2", "yes", "none", "NaN", "-inf", "[1]", "{}"]),
                  ODD_TEXT, PATHLIKE)
 HUGE_INT = st.integers(10**10, 10**40)
@@ -596,6 +596,7 @@ REPORT_VALUES = st.sampled_from(["populated", "pgservice-train", "0123456789abcd
 
 
 @fuzz("report_flags")
+@example(args=["--run-id", "\r", "--experiment", "populated"])  # found by Hypothesis: a two-line message
 @given(args=argv("report", ["reports", "out", "../outside/r", "/proc/pgservice-r"],
                  required={"--experiment": "populated"}))
 def test_report_flags(args, populated, monkeypatch, tmp_path_factory):
@@ -659,6 +660,8 @@ REGRESSIONS: list[tuple[str, list[str], dict[str, bytes]]] = [
     # a NUL byte: yaml's reader refuses it when the loader is made, before parsing (was a traceback)
     ("train", ["--config", "fuzz.yaml", "--no-progress"], {"fuzz.yaml": b"\x00"}),
 ]
+# test_report_flags keeps its own as @example: a carriage return in --run-id made the message
+# quoting it two lines (main now joins every message into one).
 
 
 @pytest.mark.parametrize("command,args,files", REGRESSIONS, ids=[" ".join(r[1])[:60] for r in REGRESSIONS])
@@ -739,8 +742,9 @@ def test_generators_cover_every_field_and_flag():
 
 def test_tune_in_a_real_process_writes_only_where_the_readme_says(tmp_path):
     """One accepted sweep end to end, with names that are legal but unusual, in a scratch
-    $HOME: every file it leaves is under PGSERVICE_HOME (the store, --storage, --output) or
-    Ray's token directory ~/.ray (Ray's session directory is /tmp/ray, outside this check)."""
+    $HOME: every file it leaves is under PGSERVICE_HOME (the store, --storage, --output), Ray's
+    token directory ~/.ray or matplotlib's font cache ~/.cache/matplotlib (Ray's session
+    directory is /tmp/ray, outside this check)."""
     home, user = tmp_path / "home", tmp_path / "user"
     home.mkdir()
     user.mkdir()
@@ -753,6 +757,7 @@ def test_tune_in_a_real_process_writes_only_where_the_readme_says(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert (home / "tune_results" / "fz.1_a-B" / "pgservice_sweep.json").exists()
     assert (home / "mlruns" / "artifacts" / "team" / "fuzz x").is_dir()
+    allowed = (".ray", ".cache/matplotlib")  # Ray's token directory, matplotlib's font cache
     stray = sorted(str(p.relative_to(tmp_path)) for p in user.rglob("*")
-                   if p.is_file() and not p.relative_to(user).parts[0] == ".ray")
+                   if p.is_file() and not str(p.relative_to(user)).startswith(allowed))
     assert not stray, stray
