@@ -152,8 +152,11 @@ FIELD_NAMES = st.one_of(st.sampled_from(FIELDS), st.sampled_from(FIELDS), JUNK)
 
 @st.composite
 def config_mapping(draw, min_size=0, max_size=6) -> dict[str, Any]:
-    names = draw(st.lists(FIELD_NAMES, min_size=min_size, max_size=max_size, unique=True))
-    return {n: draw(field_value(n)) if n in TrainConfig.model_fields else draw(field_value("sigma")) for n in names}
+    names = draw(st.lists(st.sampled_from(FIELDS) if draw(st.integers(0, 3)) else FIELD_NAMES,
+                          min_size=min_size, max_size=max_size, unique=True))
+    mostly_valid = draw(st.booleans())
+    return {n: draw(valid_value(n) if mostly_valid and draw(st.integers(0, 5)) else field_value(n))
+            if n in TrainConfig.model_fields else draw(field_value("sigma")) for n in names}
 
 
 # -- files ----------------------------------------------------------------------------------------
@@ -185,8 +188,8 @@ def render(data: Any) -> bytes:
 @st.composite
 def file_bytes(draw, mapping: st.SearchStrategy) -> bytes:
     """A YAML mapping of the file's shape, or something that is not one."""
-    choice = draw(st.integers(0, 9))
-    if choice <= 5:
+    choice = draw(st.integers(0, 13))
+    if choice <= 5 or choice > 9:
         return render(draw(mapping))
     if choice == 6:
         return draw(st.binary(max_size=64))
@@ -207,8 +210,9 @@ def train_file(draw) -> dict[str, Any]:
 
 @st.composite
 def distribution(draw, name: str) -> Any:
-    kind = draw(st.one_of(st.sampled_from(DISTRIBUTIONS), JUNK))
-    value = field_value(name) if name in TrainConfig.model_fields else JUNK
+    kind = draw(st.sampled_from(DISTRIBUTIONS) if draw(st.integers(0, 5)) else JUNK)
+    value = (valid_value(name) if draw(st.integers(0, 2)) else field_value(name)) if name in TrainConfig.model_fields \
+        else JUNK
     if kind == "grid" and draw(st.integers(0, 4)):
         values = draw(st.lists(value, min_size=1, max_size=3))
     elif kind in DISTRIBUTIONS and kind != "grid" and draw(st.integers(0, 4)):
@@ -223,10 +227,27 @@ def distribution(draw, name: str) -> Any:
     return spec
 
 
+SEARCHABLE = [f for f in FIELDS if f not in ("algo", "seed", "repetitions")]
+
+
+@st.composite
+def valid_space(draw) -> dict[str, Any]:
+    """A space the schema allows: fields and grid values valid one by one (combinations may not be)."""
+    names = draw(st.lists(st.sampled_from(SEARCHABLE), min_size=1, max_size=2, unique=True))
+    return {"algo": draw(st.sampled_from(ALGOS)),
+            "fixed": draw(st.dictionaries(st.sampled_from(SEARCHABLE), st.nothing(), max_size=0)),
+            "space": {n: {"grid": draw(st.lists(valid_value(n), min_size=1, max_size=2))} for n in names}}
+
+
 @st.composite
 def space_mapping(draw) -> dict[str, Any]:
-    keys = draw(st.lists(st.one_of(st.sampled_from(sorted(SPACE_FILE_KEYS)), JUNK), min_size=1, max_size=5,
-                         unique=True))
+    if draw(st.integers(0, 2)) == 0:
+        return draw(valid_space())
+    keys = draw(st.lists(st.sampled_from(sorted(SPACE_FILE_KEYS)), min_size=1, max_size=5, unique=True))
+    if draw(st.integers(0, 9)):
+        keys = sorted({*keys, "space", "algo"})
+    if not draw(st.integers(0, 4)):
+        keys.append(draw(JUNK))
     out: dict[str, Any] = {}
     for key in keys:
         if key == "algo":
@@ -235,7 +256,8 @@ def space_mapping(draw) -> dict[str, Any]:
             out[key] = draw(st.one_of(config_mapping(max_size=4), config_mapping(max_size=4), JUNK,
                                       st.lists(st.integers(), max_size=2)))
         elif key == "space":
-            names = draw(st.lists(FIELD_NAMES, min_size=0, max_size=3, unique=True))
+            names = draw(st.lists(st.sampled_from([f for f in FIELDS if f not in ("algo", "seed", "repetitions")])
+                                  if draw(st.integers(0, 4)) else FIELD_NAMES, min_size=0, max_size=3, unique=True))
             out[key] = {n: draw(distribution(n)) for n in names}
         else:
             out[key] = draw(field_value("sigma"))
@@ -244,8 +266,17 @@ def space_mapping(draw) -> dict[str, Any]:
 
 @st.composite
 def plan_mapping(draw) -> dict[str, Any]:
-    keys = draw(st.lists(st.one_of(st.sampled_from(sorted(PLAN_FILE_KEYS)), JUNK), min_size=1, max_size=4,
-                         unique=True))
+    if draw(st.integers(0, 2)) == 0:  # a plan the schema allows, field by field
+        names = draw(st.lists(st.sampled_from(["reinforce", "ac-full", "x.1"]), min_size=1, max_size=2, unique=True))
+        return {"repetitions": draw(st.integers(1, 3)),
+                "variants": {n: {f: draw(valid_value(f)) for f in draw(st.lists(st.sampled_from(SEARCHABLE),
+                                                                                max_size=2, unique=True))}
+                             for n in names}}
+    keys = draw(st.lists(st.sampled_from(sorted(PLAN_FILE_KEYS)), min_size=1, max_size=3, unique=True))
+    if draw(st.integers(0, 9)):
+        keys = sorted({*keys, "variants"})
+    if not draw(st.integers(0, 4)):
+        keys.append(draw(JUNK))
     out: dict[str, Any] = {}
     for key in keys:
         if key == "repetitions":
@@ -253,8 +284,8 @@ def plan_mapping(draw) -> dict[str, Any]:
         elif key == "fixed":
             out[key] = draw(st.one_of(config_mapping(max_size=4), JUNK))
         elif key == "variants":
-            names = draw(st.lists(st.one_of(st.sampled_from(["reinforce", "ac-full", "ac-bootstrap"]), JUNK,
-                                            PATHLIKE), min_size=0, max_size=3, unique=True))
+            names = draw(st.lists(st.sampled_from(["reinforce", "ac-full", "ac-bootstrap"]) if draw(st.integers(0, 3))
+                                  else st.one_of(JUNK, PATHLIKE), min_size=0, max_size=3, unique=True))
             out[key] = {n: draw(st.one_of(config_mapping(max_size=3), config_mapping(max_size=3), JUNK))
                         for n in names}
         else:
@@ -559,6 +590,9 @@ def test_train_config_file(data, flags, monkeypatch):
 @fuzz("space_file")
 @given(data=file_bytes(space_mapping()), algo=st.sampled_from(ALGOS))
 def test_tune_space_file(data, algo, monkeypatch):
+    with contextlib.suppress(Exception):  # --algo as the file says, when it says one
+        algo = dict(yaml.safe_load(data)).get("algo", algo) if isinstance(dict(yaml.safe_load(data)).get("algo"), str) \
+            else algo
     run_case(["--algo", algo, "--space", "fuzz.yaml", *sum(([k, v] for k, v in TUNE_SMALL.items()), []),
               "--no-progress", "--no-log-models"], monkeypatch, "tune", {"fuzz.yaml": data})
 
