@@ -21,7 +21,7 @@ from pgservice.console import print_report as _print_report
 from pgservice.console import quiet as _quiet
 from pgservice.console import resume_command as _resume_command
 from pgservice.engine.config import ALGOS, ConfigError, build_config, train_values_from_file
-from pgservice.paths import config_file, default_space_file, output_file, writable_dir
+from pgservice.paths import config_file, default_space_file, experiment_name, output_file, writable_dir
 
 app = typer.Typer(
     add_completion=False,
@@ -71,12 +71,15 @@ def train(
     """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
     _quiet(verbose)
     cfg = merged_config(config, config_values(values))
+    experiment_name(experiment)
     output = output_file(output)
 
+    from pgservice.engine.config import check_resources
     from pgservice.engine.envs import describe_env
     from pgservice.tracking.store import check_reachable, resolve_tracking_uri
 
     env_info = describe_env(cfg.env)
+    check_resources(cfg, env_info)
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
 
@@ -126,11 +129,12 @@ def tune(
 
     _quiet(verbose)
 
+    from pgservice.engine.config import machine_cpus
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
     from pgservice.orchestration.search import check_search
-    from pgservice.orchestration.space import load_space, point_to_config
-    from pgservice.orchestration.spec import SweepSpec
+    from pgservice.orchestration.space import check_space_resources, load_space, point_to_config
+    from pgservice.orchestration.spec import SweepSpec, sweep_name
     from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
@@ -168,14 +172,21 @@ def tune(
         first = {d.name: d.values[0] for d in sp.dimensions}
         cfg = point_to_config(sp, first, {**overrides, "repetitions": repetitions, "seed": seed})
         describe_env(cfg.env)
+        if name is not None:
+            sweep_name(name, "--name")
+        if experiment is not None:
+            experiment_name(experiment)
+        # the largest trial x the trials a local Ray runs at once (one CPU each) must fit this machine
+        at_once = None if address else min(max_concurrent or machine_cpus(), num_samples)
+        check_space_resources(sp, {**overrides, "repetitions": repetitions, "seed": seed}, at_once, confirm)
         uri = resolve_tracking_uri(tracking_uri)
         check_reachable(uri)
         check_ray_address(address)
         writable_dir(storage, "--storage")
-        sweep_name = name or f"{algo}-{search}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
-        if (storage / sweep_name).exists():
-            _fail(f"--name: a sweep named {sweep_name!r} exists in {storage}; use --resume {sweep_name} or another name")
-        fields = dict(name=sweep_name, algo=algo, space_file=str(Path(file).resolve()), search=search,
+        new_name = name or f"{algo}-{search}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
+        if (storage / new_name).exists():
+            _fail(f"--name: a sweep named {new_name!r} exists in {storage}; use --resume {new_name} or another name")
+        fields = dict(name=new_name, algo=algo, space_file=str(Path(file).resolve()), search=search,
                       num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
                       log_models=log_models, max_failures=max_failures, max_concurrent=max_concurrent,
@@ -215,9 +226,10 @@ def reproduce_ablation(
 
     _quiet(verbose)
 
-    from pgservice.engine.envs import describe_env
-    from pgservice.orchestration.ablation import load_ablation
+    from pgservice.engine.config import machine_cpus
+    from pgservice.orchestration.ablation import check_plan_resources, load_ablation
     from pgservice.orchestration.ray_cluster import check_ray_address
+    from pgservice.orchestration.spec import sweep_name
     from pgservice.orchestration.sweep import open_study, run_sweep
     from pgservice.tracking.schema import Kind
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
@@ -228,9 +240,11 @@ def reproduce_ablation(
     if reps < 1:
         _fail(f"--repetitions: must be at least 1 (got {reps})")
     overrides = {k: v for k, v in {"budget": budget}.items() if v is not None}
-    for variant in plan.variants:
-        cfg = plan.config(variant, {**overrides, "repetitions": reps, "seed": seed})
-    describe_env(cfg.env)
+    experiment_name(experiment)
+    if name is not None:
+        sweep_name(name, "--name")
+    at_once = None if address else min(max_concurrent or machine_cpus(), len(plan.variants))
+    check_plan_resources(plan, {**overrides, "repetitions": reps, "seed": seed}, at_once)  # envs, memory
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
     check_ray_address(address)
@@ -271,6 +285,7 @@ def report(
     from pgservice.reporting.report import build_report
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
+    experiment_name(experiment)
     uri = resolve_tracking_uri(tracking_uri)
     if tracking_uri is None and not (embedded_root() / "mlflow.db").exists():
         _fail(f"--experiment: no MLflow store at {embedded_root()} (pass --tracking-uri)")
@@ -316,8 +331,8 @@ def main() -> None:
     prefix = f"pgservice {command}".strip()
     try:
         app(standalone_mode=False)
-    except ConfigError as err:
-        print(f"{prefix}: error: {err}", file=sys.stderr)
+    except ConfigError as err:  # one line, whatever the message quotes (a name with a CR in it)
+        print(f"{prefix}: error: {' '.join(str(err).split())}", file=sys.stderr)
         sys.exit(2)
     except TrackingError as err:  # MLflow could not take the writes (see README: reliability)
         print(f"{prefix}: error: {err}", file=sys.stderr)
@@ -325,7 +340,7 @@ def main() -> None:
     except click_exceptions.NoArgsIsHelpError:
         sys.exit(0)
     except click_exceptions.UsageError as err:
-        message = err.format_message().replace("\n", " ")
+        message = " ".join(err.format_message().split())
         print(f"{prefix}: error: {message}", file=sys.stderr)
         sys.exit(2)
     except (typer.Exit, click_exceptions.ClickException) as err:
