@@ -1,33 +1,53 @@
-# One image for pgservice, the Ray head and the Ray workers: the same Python, the same Ray,
-# CPU-only torch. Build from the repository root:
-#   docker compose -f docker/compose.yaml build
-FROM python:3.11-slim
+# One image for pgservice, the MLflow server, the Ray head and the Ray workers: the same
+# Python, the same Ray, CPU-only torch. Build it with scripts/compose-build.sh (it hands the
+# build the host's pip configuration), or from the repository root:
+#   docker compose -f docker/compose.yaml --env-file docker/.env build
+#
+# The Python base is a build argument: the registry's python:3.11-slim by default, or the
+# local stand-in that scripts/make-local-images.sh makes from Debian's packages
+# (PYTHON_IMAGE=pgservice-local/python:3.11) where no registry answers.
+ARG PYTHON_IMAGE=python:3.11-slim
+FROM ${PYTHON_IMAGE}
 
 ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PYTHONUNBUFFERED=1 \
     GIT_PYTHON_REFRESH=quiet
 
-# torch first, so the project install finds it satisfied. A plain `torch` from the default
-# index is the multi-GB CUDA build: set TORCH_INDEX_URL (docker/.env) to PyTorch's CPU
-# wheel index to get the CPU build.
+# pip's index configuration for the build only (not kept in the image's environment):
+# scripts/compose-build.sh passes the host's, its local indexes served on the host's loopback
+# (the build runs with the host's network), so the image gets the packages and the CPU torch
+# wheel that scripts/bootstrap.sh installs on the host; PIP_CERT_URL is the CA bundle pip
+# trusts there (docker/pip-install.sh fetches it for the build's pip).
+ARG PIP_INDEX_URL=https://pypi.org/simple
+ARG PIP_EXTRA_INDEX_URL=
+ARG PIP_FIND_LINKS=
+ARG PIP_CERT_URL=
+COPY docker/pip-install.sh /usr/local/bin/pip-install
+# torch first, so the project install finds it satisfied. A plain `torch` from PyPI is the
+# multi-GB CUDA build: pip's configured index (the host's) or TORCH_INDEX_URL (e.g.
+# https://download.pytorch.org/whl/cpu) serves the CPU build.
 ARG TORCH_VERSION=2.13.0
 ARG TORCH_INDEX_URL=
 RUN if [ -n "$TORCH_INDEX_URL" ]; then \
-        pip install --index-url "$TORCH_INDEX_URL" "torch==${TORCH_VERSION}"; \
+        pip-install --index-url "$TORCH_INDEX_URL" "torch==${TORCH_VERSION}"; \
     else \
-        pip install "torch==${TORCH_VERSION}"; \
-    fi
+        pip-install "torch==${TORCH_VERSION}"; \
+    fi \
+    && python -c "import torch; assert not torch.version.cuda, 'a CUDA torch: set TORCH_INDEX_URL'"
 
 WORKDIR /opt/pgservice
 COPY pyproject.toml README.md ./
 COPY pgservice ./pgservice
 COPY tune_configs ./tune_configs
 # [cluster]: Ray with its dashboard, which serves the Ray UI and `ray job submit` on the head.
-RUN pip install ".[cluster]" "psycopg2-binary>=2.9"
+RUN pip-install ".[cluster]" "psycopg2-binary>=2.9"
 
+COPY docker/pgservice-entrypoint.sh /usr/local/bin/pgservice-entrypoint
+COPY docker/mlflow-entrypoint.sh /usr/local/bin/mlflow-entrypoint
 # Unprivileged user; Tune's shared storage and MLflow's artifacts live on volumes.
-RUN useradd --create-home --uid 1000 pgservice && mkdir -p /tune /mlartifacts /reports \
-    && chown pgservice /tune /mlartifacts /reports
+RUN useradd --create-home --uid 1000 pgservice && mkdir -p /tune /mlartifacts /home/pgservice/reports \
+    && chown pgservice /tune /mlartifacts /home/pgservice/reports
 USER pgservice
 WORKDIR /home/pgservice
 ENV PGSERVICE_HOME=/home/pgservice \
