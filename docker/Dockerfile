@@ -41,7 +41,8 @@ COPY pyproject.toml README.md ./
 COPY pgservice ./pgservice
 COPY tune_configs ./tune_configs
 # [cluster]: Ray with its dashboard, which serves the Ray UI and `ray job submit` on the head.
-RUN pip-install ".[cluster]" "psycopg2-binary>=2.9"
+# mlflow[auth]: the basic-auth app of the compose MLflow server (Flask-WTF).
+RUN pip-install ".[cluster]" "mlflow[auth]" "psycopg2-binary>=2.9"
 
 COPY docker/pgservice-entrypoint.sh /usr/local/bin/pgservice-entrypoint
 COPY docker/mlflow-entrypoint.sh /usr/local/bin/mlflow-entrypoint

@@ -78,6 +78,7 @@ services:
       MLFLOW_AUTH_DATABASE_URI: postgresql+psycopg2://mlflow:${POSTGRES_PASSWORD:?set POSTGRES_PASSWORD in docker/.env}@postgres:5432/mlflow
       MLFLOW_ADMIN_USERNAME: ${MLFLOW_ADMIN_USERNAME:-admin}
       MLFLOW_ADMIN_PASSWORD: ${MLFLOW_ADMIN_PASSWORD:?set MLFLOW_ADMIN_PASSWORD in docker/.env}
+      MLFLOW_FLASK_SERVER_SECRET_KEY: ${MLFLOW_FLASK_SERVER_SECRET_KEY:-}
     depends_on:
       postgres:
         condition: service_healthy
@@ -158,7 +159,8 @@ services:
         condition: service_healthy
     volumes:
       - tune:/tune
-      - ../reports:/host/reports
+      # the host's reports/ (PGSERVICE_REPORTS: another host directory)
+      - ${PGSERVICE_REPORTS:-../reports}:/host/reports
     shm_size: 1gb
 
 volumes:

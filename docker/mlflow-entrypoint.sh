@@ -27,6 +27,12 @@ admin_username = ${MLFLOW_ADMIN_USERNAME:-admin}
 authorization_function = mlflow.server.auth:authenticate_request_basic_auth
 INI
 export MLFLOW_AUTH_CONFIG_PATH
+# The UI's CSRF protection needs one secret key for all the server's workers: docker/.env's,
+# or a new random one per start (UI sessions then end at a restart; API clients do not care).
+if [ -z "${MLFLOW_FLASK_SERVER_SECRET_KEY:-}" ]; then
+  MLFLOW_FLASK_SERVER_SECRET_KEY=$(python -c "import secrets; print(secrets.token_urlsafe(32))")
+fi
+export MLFLOW_FLASK_SERVER_SECRET_KEY
 # MLflow reads the bootstrap password from here (only while the admin user does not exist yet:
 # afterwards the user store on PostgreSQL holds it; rotate it through MLflow's API).
 export MLFLOW_AUTH_ADMIN_PASSWORD="$password"

@@ -48,7 +48,12 @@ case "${1:-}" in
     fi
     joined=1 ;;
 esac
-leave() { [ "$joined" = 1 ] && ray stop --force >/dev/null 2>&1; joined=0; }
+# a graceful stop lets the head drop this node at once (a forced one leaves it to be found dead)
+leave() {
+  [ "$joined" = 1 ] || return 0
+  timeout 60 ray stop --grace-period 20 >/dev/null 2>&1 || ray stop --force >/dev/null 2>&1
+  joined=0
+}
 pgservice "$@" &
 child=$!
 trap 'kill -TERM "$child" 2>/dev/null' TERM INT HUP
