@@ -9,7 +9,7 @@ to those URLs, as shell assignments:
 
     PIP_INDEX_URL=...  PIP_EXTRA_INDEX_URL=...  PIP_FIND_LINKS=...  PIP_CERT_URL=...
 
-then keeps serving until killed (or until --seconds pass). Remote URLs are passed on as they
+then keeps serving until killed, its parent process ends, or --seconds pass. Remote URLs are passed on as they
 are. pip's `cert` (the CA bundle it trusts, e.g. a proxy's CA) is served too, as
 PIP_CERT_URL: the build fetches it into a file for PIP_CERT. Used by scripts/compose-build.sh; pip's settings come from `pip config list` and the
 PIP_* environment (the environment wins, as in pip).
@@ -27,6 +27,7 @@ import subprocess
 import sys
 import tempfile
 import threading
+import time
 from pathlib import Path
 from urllib.parse import unquote, urlparse
 
@@ -111,6 +112,14 @@ def main() -> None:
     timer = threading.Timer(args.seconds, server.shutdown)
     timer.daemon = True
     timer.start()
+    parent = os.getppid()
+
+    def orphaned() -> None:  # the build that started this is gone: stop serving
+        while os.getppid() == parent:
+            time.sleep(2)
+        server.shutdown()
+
+    threading.Thread(target=orphaned, daemon=True).start()
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(0))
     try:
         server.serve_forever()

@@ -107,8 +107,15 @@ class Stack:
         start = time.monotonic()
         proc = sh([*self.args(), "run", "--rm", "-T", "pgservice", *cli], timeout, check=False)
         self.timings[f"run {cli[0]} {len(self.timings)}"] = time.monotonic() - start
-        log(f"run --rm pgservice {' '.join(cli)} -> {proc.returncode} in {time.monotonic() - start:.0f} s")
+        saved = self.save(f"run-{len(self.timings)}-{cli[0]}", proc.stdout, proc.stderr)
+        log(f"run --rm pgservice {' '.join(cli)} -> {proc.returncode} in {time.monotonic() - start:.0f} s ({saved})")
         return proc
+
+    def save(self, name: str, stdout: str, stderr: str = "") -> Path:
+        path = self.root / "logs" / f"{name}.log"
+        path.parent.mkdir(exist_ok=True)
+        path.write_text(f"{stdout}\n----- stderr -----\n{stderr}")
+        return path
 
     def up(self) -> None:
         sh([*self.args(), "up", "-d", "--scale", "ray-worker=2"], 600)
@@ -123,7 +130,7 @@ class Stack:
             except requests.RequestException:
                 pass
             time.sleep(2)
-        raise AssertionError(f"the stack did not come up within {timeout} s:\n{self.logs()}")
+        raise AssertionError(f"the stack did not come up within {timeout} s:\n{self.logs()[-6000:]}")
 
     def containers(self, service: str) -> list[str]:
         out = sh(["docker", "ps", "-q", "--filter", f"label=com.docker.compose.project={self.project}",
@@ -148,7 +155,7 @@ class Stack:
         return nodes
 
     def logs(self) -> str:
-        return sh([*self.args(), "logs", "--tail", "40"], 120, check=False).stdout[-8000:]
+        return sh([*self.args(), "logs", "--no-color", "--tail", "300"], 120, check=False).stdout
 
     def down(self, volumes: bool) -> None:
         sh([*self.args(), "--profile", "cli", "down", *(["-v"] if volumes else []), "--remove-orphans"], 300,
@@ -182,6 +189,8 @@ def stack(tmp_path_factory):
                 os.environ.pop(k, None)
             else:
                 os.environ[k] = v
+        if s.env_file.exists():
+            log(f"services' logs: {s.save('services', s.logs())}")
         s.down(volumes=True)
         if dockerd:
             os.kill(dockerd, 15)
@@ -192,6 +201,12 @@ def client(stack):
     from mlflow import MlflowClient
 
     return MlflowClient(stack.uri)
+
+
+def said(proc) -> str:
+    """What a failed run said, without Ray's raylet state dumps, and the services' logs."""
+    text = "\n".join(line for line in (proc.stdout + "\n" + proc.stderr).splitlines() if "[state-dump]" not in line)
+    return text[-6000:]
 
 
 def runs_of(stack, experiment: str):
@@ -223,7 +238,7 @@ def test_sweep_runs_on_several_nodes_tracked_behind_the_login(stack):
     assert len(nodes) == 3, nodes
     proc = stack.run("tune", *SWEEP, "--budget", "200", "--num-samples", "4", "--name", "sweep1", "--experiment", "compose-sweep",
                      "--output", "reports/sweep1.json")
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert proc.returncode == 0, said(proc)
     out_file = stack.reports / "sweep1.json"
     assert out_file.stat().st_uid == HOST_UID  # the host's reports/, owned by the directory's owner
     out = json.loads(out_file.read_text())
@@ -260,7 +275,7 @@ def test_sweep_runs_on_several_nodes_tracked_behind_the_login(stack):
 def test_ablation_and_report_reach_the_host_and_the_server(stack):
     proc = stack.run("reproduce-ablation", "--repetitions", "1", "--budget", "100", "--no-progress", "--name",
                      "ablation1", "--experiment", "compose-ablation")
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert proc.returncode == 0, said(proc)
     host = stack.reports / "compose-ablation"
     assert (host / "report.md").is_file() and (host / "ablation.json").is_file()
     assert all(p.stat().st_uid == HOST_UID for p in [host, *host.rglob("*")])
@@ -277,11 +292,14 @@ def test_ablation_and_report_reach_the_host_and_the_server(stack):
     names = {p.name for p in got.rglob("*") if p.is_file()}
     assert {"report.md", "ablation.json", "validation.png", "curves_all.png"} <= names, names
     assert (got / "report.md").read_text() == (host / "report.md").read_text()
-    for rep in (r for r in runs if r.data.tags.get("pgservice.kind") == "repetition"):
-        assert client(stack).list_artifacts(rep.info.run_id), rep.info.run_id  # models
+    reps = [r for r in runs if r.data.tags.get("pgservice.kind") == "repetition"]
+    assert len(reps) == 4 and all("model_uri.actor" in r.data.tags for r in reps)
+    critic = next(r.data.tags["model_uri.critic"] for r in reps if "model_uri.critic" in r.data.tags)
+    local = Path(mlflow.artifacts.download_artifacts(critic, dst_path=str(stack.root / "critic")))
+    assert any(p.name == "model.pt2" and p.stat().st_size > 0 for p in local.rglob("*"))
     # `report` rebuilds a sweep's report from the server alone (no Ray)
     proc = stack.run("report", "--experiment", "compose-sweep", "--output-dir", "reports/sweep1-report")
-    assert proc.returncode == 0, proc.stdout[-4000:] + proc.stderr[-4000:]
+    assert proc.returncode == 0, said(proc)
     assert (stack.reports / "sweep1-report" / "report.md").stat().st_uid == HOST_UID
     assert json.loads((stack.reports / "sweep1-report" / "sweep.json").read_text())
 
@@ -329,7 +347,8 @@ def test_a_killed_worker_s_trial_is_retried_on_another_node(stack):
             driver.kill()
             driver.communicate(timeout=60)
     stack.timings["run tune (kill)"] = time.monotonic() - start
-    assert driver.returncode == 0, output[-6000:]
+    stack.save("run-tune-kill", output)
+    assert driver.returncode == 0, "\n".join(ln for ln in output.splitlines() if "[state-dump]" not in ln)[-6000:]
     out = json.loads((stack.reports / "sweep2.json").read_text())
     assert len(out["trials"]) == 3 and all(t["status"] == "TERMINATED" for t in out["trials"]), out["trials"]
     by_id = {t["trial_id"]: t for t in out["trials"]}
