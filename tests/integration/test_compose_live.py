@@ -360,8 +360,10 @@ def test_a_killed_worker_s_trial_is_retried_on_another_node(stack):
     trials = [r for r in runs if r.data.tags.get("pgservice.kind") == "trial"]
     assert len(trials) == 3 and all(r.info.status == "FINISHED" for r in runs), [(r.data.tags.get(
         "pgservice.kind"), r.info.status) for r in runs]
-    log(f"sweep2: trials {victims} moved off node {killed[:8]} to "
-        f"{[by_id[t]['node_id'][:8] for t in victims]}")
+    state = sh(["docker", "inspect", "-f", "{{.State.Status}} restarts={{.RestartCount}}", workers[killed]], 60,
+               check=False).stdout.strip()
+    log(f"sweep2: trials {victims} moved off node {killed[:8]} to {[by_id[t]['node_id'][:8] for t in victims]}"
+        f" (nodes: {[n[:8] for n in nodes]}; the killed container now: {state})")
 
 
 @pytest.mark.timeout(900)
