@@ -37,12 +37,18 @@ RUN if [ -n "$TORCH_INDEX_URL" ]; then \
     && python -c "import torch; assert not torch.version.cuda, 'a CUDA torch: set TORCH_INDEX_URL'"
 
 WORKDIR /opt/pgservice
-COPY pyproject.toml README.md ./
-COPY pgservice ./pgservice
-COPY tune_configs ./tune_configs
+# The dependencies first, from pyproject.toml alone, so that a change to the code or the README
+# rebuilds only the cheap layers below (Docker's layer cache).
 # [cluster]: Ray with its dashboard, which serves the Ray UI and `ray job submit` on the head.
 # mlflow[auth]: the basic-auth app of the compose MLflow server (Flask-WTF).
-RUN pip-install ".[cluster]" "mlflow[auth]" "psycopg2-binary>=2.9"
+COPY pyproject.toml ./
+RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
+print('\n'.join(p['dependencies'] + p['optional-dependencies']['cluster']))" > /tmp/requirements.txt \
+    && pip-install -r /tmp/requirements.txt "mlflow[auth]" "psycopg2-binary>=2.9" && rm /tmp/requirements.txt
+COPY README.md ./
+COPY pgservice ./pgservice
+COPY tune_configs ./tune_configs
+RUN pip-install --no-deps ".[cluster]"
 
 COPY docker/pgservice-entrypoint.sh /usr/local/bin/pgservice-entrypoint
 COPY docker/mlflow-entrypoint.sh /usr/local/bin/mlflow-entrypoint

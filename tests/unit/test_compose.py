@@ -126,7 +126,10 @@ def test_dockerfile_builds_one_image_on_a_base_argument_with_cpu_torch_and_the_p
     assert "ARG PYTHON_IMAGE=python:3.11-slim\nFROM ${PYTHON_IMAGE}" in DOCKERFILE
     assert "torch==${TORCH_VERSION}" in DOCKERFILE and "ARG TORCH_VERSION=2.13.0" in DOCKERFILE
     assert "COPY pgservice ./pgservice" in DOCKERFILE
-    assert 'pip-install ".[cluster]" "mlflow[auth]"' in DOCKERFILE  # Ray with its dashboard; MLflow's login
+    # Ray with its dashboard; MLflow's login; the dependencies cached apart from the code
+    assert "optional-dependencies']['cluster']" in DOCKERFILE and '"mlflow[auth]"' in DOCKERFILE
+    assert DOCKERFILE.index("COPY pyproject.toml ./") < DOCKERFILE.index("COPY pgservice ./pgservice")
+    assert 'pip-install --no-deps ".[cluster]"' in DOCKERFILE
     for arg in ("PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS", "PIP_CERT_URL"):
         assert f"ARG {arg}=" in DOCKERFILE  # the host's pip configuration (scripts/compose-build.sh)
     assert "USER pgservice" in DOCKERFILE
