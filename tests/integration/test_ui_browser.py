@@ -111,6 +111,11 @@ def _expand(page, run_id: str) -> None:
     page.locator(f"[row-id='{run_id}'] [col-id='attributes.`Run Name`'] button").first.click()
 
 
+def _wait_for_image(page) -> None:
+    """An artifact image the UI fetched (a blob: URL) is rendered with real pixels."""
+    page.wait_for_function("() => [...document.images].some(i => i.src.startsWith('blob:') && i.naturalWidth > 100)")
+
+
 def _chart_drawn(page, metric: str) -> bool:
     """The chart card titled `metric` holds a plotly plot with a drawn line."""
     return page.evaluate("""(name) => {
@@ -181,7 +186,7 @@ def test_a_repetition_shows_its_training_curve_and_validation_histogram(page, ui
     page.goto(f"{ui}/#/experiments/{exp_id}/runs/{rep.info.run_id}/artifacts{ML}")
     page.get_by_text("validation", exact=True).first.click()
     page.get_by_text("attempt_1_hist.png", exact=True).first.click()
-    page.wait_for_function("() => [...document.images].some(i => i.src.startsWith('blob:') && i.naturalWidth > 100)")
+    _wait_for_image(page)
 
 
 def test_the_experiments_models_and_the_registered_version(page, ui, store):
@@ -211,4 +216,4 @@ def test_the_ablation_run_holds_the_report(page, ui, store):
     page.get_by_text("report.md", exact=True).first.click()
     page.get_by_text("pgservice report: ablation").first.wait_for()  # the markdown, rendered
     page.get_by_text("curves_all.png", exact=True).first.click()
-    page.wait_for_function("() => [...document.images].some(i => i.src.startsWith('blob:') && i.naturalWidth > 100)")
+    _wait_for_image(page)
