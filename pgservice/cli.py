@@ -74,8 +74,8 @@ def train(
     experiment_name(experiment)
     output = output_file(output)
 
-    from pgservice.engine.config import check_resources
     from pgservice.engine.envs import describe_env
+    from pgservice.engine.resources import check_resources
     from pgservice.tracking.store import check_reachable, resolve_tracking_uri
 
     env_info = describe_env(cfg.env)
@@ -129,8 +129,8 @@ def tune(
 
     _quiet(verbose)
 
-    from pgservice.engine.config import machine_cpus
     from pgservice.engine.envs import describe_env
+    from pgservice.engine.resources import machine_cpus
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
     from pgservice.orchestration.search import check_search
     from pgservice.orchestration.space import check_space_resources, load_space, point_to_config
@@ -226,7 +226,7 @@ def reproduce_ablation(
 
     _quiet(verbose)
 
-    from pgservice.engine.config import machine_cpus
+    from pgservice.engine.resources import machine_cpus
     from pgservice.orchestration.ablation import check_plan_resources, load_ablation
     from pgservice.orchestration.ray_cluster import check_ray_address
     from pgservice.orchestration.spec import sweep_name

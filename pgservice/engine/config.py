@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import reprlib
 from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
@@ -67,30 +66,57 @@ class TrainConfig(BaseModel):
         "bootstrap", description="n-step target at a time-limit truncation: bootstrap V(s_T) or cut"
     )
     budget: int = Field(10_000, ge=100, description="training trajectories per repetition")
-    criterion: float = Field(485.0, description="last-window mean return that starts validation")
+    criterion: float | None = Field(None, description="last-window mean return that starts validation "
+                                     "[the env's preset, else validation_threshold]")
     criterion_window: int = Field(100, ge=1, description="episodes in the training criterion's mean")
     validation_episodes: int = Field(1000, ge=1, description="episodes per validation")
-    validation_threshold: float = Field(475.0, description="validation mean return that passes")
+    validation_threshold: float | None = Field(None, description="validation mean return that passes "
+                                                "[the env's preset, else Gymnasium's reward_threshold]")
     validation_policy: Literal["sample", "greedy"] = Field("sample", description="clean-policy actions")
     max_attempts: int = Field(4, ge=1, description="validation attempts per repetition")
     retrain_min: int = Field(10, ge=0, description="k at a validation score of 475")
     retrain_max: int = Field(100, ge=0, description="k at a validation score of 0")
-    env: str = Field("CartPole-v1", description="Gymnasium id: Box observations, Discrete actions")
+    env: str = Field("CartPole-v1", description="Gymnasium id (or module:id): flat Box observations, "
+                     "Discrete or Box actions")
+    env_backend: Literal["auto", "gymnasium", "envpool"] = Field(
+        "auto", description="vector envs: the env's own vectorised class, else EnvPool, else SyncVectorEnv")
+    action_std: Literal["annealed", "learned"] = Field(
+        "annealed", description="Box actions: std = sigma x scale annealed, or a learned state-independent log-std")
+    action_scale: tuple[Annotated[float, Field(gt=0.0)], ...] | None = Field(
+        None, min_length=1, description="Box actions: sigma's unit per dimension [half the Box range]")
     repetitions: int = Field(5, ge=1, description="independent repetitions trained together")
     seed: int = Field(0, ge=0, le=SEED_MAX, description="seed of the first repetition; others follow")
     threads: int = Field(1, ge=1, description="CPU threads for torch and for numpy's BLAS")
 
     @model_validator(mode="before")
     @classmethod
-    def _fill_selected_set(cls, data: Any) -> Any:
+    def _fill_env_defaults(cls, data: Any) -> Any:
+        """Every field the caller left out (or None): from the env's preset (engine/presets.py),
+        then the report's selected set of the algorithm; the protocol's thresholds from the
+        preset, else Gymnasium's reward_threshold for the env (criterion = threshold)."""
         if not isinstance(data, dict):
             return data
         algo = data.get("algo", "reinforce")
-        selected = SELECTED_SETS.get(algo, {}) if isinstance(algo, str) else {}  # a bad algo: its own error
+        env = data.get("env", "CartPole-v1")
+        if not isinstance(algo, str) or not isinstance(env, str):
+            return data  # a bad algo or env: its own error
+        from pgservice.engine.presets import preset_values
+
         filled = dict(data)
-        for key, value in selected.items():
-            if filled.get(key) is None:
-                filled[key] = value
+        for defaults in (preset_values(env, algo), SELECTED_SETS.get(algo, {})):
+            for key, value in defaults.items():
+                if filled.get(key) is None:
+                    filled[key] = value
+        if filled.get("validation_threshold") is None:
+            from pgservice.engine.envs import reward_threshold
+
+            threshold = reward_threshold(env)
+            if threshold is None:
+                raise ValueError(f"validation_threshold: {env} has no preset (tune_configs/envs/) and no Gymnasium "
+                                 "reward_threshold: set criterion and validation_threshold")
+            filled["validation_threshold"] = threshold
+        if filled.get("criterion") is None:
+            filled["criterion"] = filled["validation_threshold"]
         return filled
 
     @model_validator(mode="after")
@@ -307,117 +333,3 @@ def train_values_from_file(path: Path) -> dict[str, Any]:
     for name in ("fixed", "selected"):
         values.update(section(data, name, path))
     return values
-
-
-# -- what a config needs of the machine ---------------------------------------------------
-# The sizes of what the trainer holds at once, from engine/rollout.py and engine/trainer.py;
-# every episode is taken to run to the env's time limit (the worst case, reached once the
-# policy balances). The interpreter, torch and the tracking writer process are not counted.
-ROLLOUT_CAP = 512  # play()'s first buffer length in steps, doubled while episodes run on
-SYNC_ENV_BYTES = 8192  # one env inside a SyncVectorEnv (measured: 4.5-5.3 KiB, Acrobot, MountainCar)
-NATIVE_ENV_BYTES = 256  # one env of a native vector env (measured: 222 B, CartPole)
-UPDATE_CHUNK_ROWS = 8192  # trainer.UPDATE_CHUNK_ROWS
-
-
-def _steps(max_episode_steps: int | None) -> tuple[int, int]:
-    """(T, C): the longest episode, and the rollout buffer length play() grows to for it."""
-    t = max_episode_steps or ROLLOUT_CAP  # no time limit: at least the first buffer
-    cap = ROLLOUT_CAP
-    while cap < t:
-        cap *= 2
-    return t, cap
-
-
-def memory_estimate(config: TrainConfig, obs_dim: int, n_actions: int, max_episode_steps: int | None,
-                    native_vector_env: bool = False) -> dict[str, int]:
-    """Bytes the trainer of `config` holds at its peak, by part: 'networks' (weights, gradients
-    and Adam's two moments, each repetition's copy, and a checkpoint's clone), 'rollout'
-    (R*f envs for one update: the [R, f, T, obs_dim] float32 record with actions, rewards and
-    done flags, then the update's packed copies, float64 targets and index arrays),
-    'validation' (validation_episodes envs played at once, no record kept), 'envs' (the
-    vector envs of both sizes, kept for reuse). Rollout and validation never overlap."""
-    r = config.repetitions
-    f = min(config.update_every or 1, config.budget)
-    d = obs_dim
-    t, cap = _steps(max_episode_steps)
-    widths = [d, *config.hidden]
-    nets = [n_actions] + ([1] if config.uses_critic else [])
-    params = sum(sum((a + 1) * b for a, b in zip(widths, [*widths[1:], out])) for out in nets)
-    networks = 5 * 4 * r * params  # float32: weights, gradient, exp_avg, exp_avg_sq, a clone
-    n = r * f
-    hidden = sum(config.hidden)
-    record = n * (cap + 1) * (4 * (d + 1) + 8 + 4 + 2)  # obs with a ones column, actions, rewards, done flags
-    # _update: a contiguous copy of obs, its packed gather and the padded packed copy (12 d),
-    # index arrays (nonzero, positions: ~7 int64), float64 returns and targets (~8 arrays),
-    # packed actions, weights, targets and the valid mask (~28), the critic's V over every state.
-    per_step = 12 * d + 7 * 8 + 8 * 8 + 28 + (8 + 8 * max(config.hidden) if config.uses_critic else 0)
-    chunk = UPDATE_CHUNK_ROWS * hidden * 4 * 4 * len(nets)  # activations kept for backward, per chunk
-    rollout = record + n * t * per_step + chunk + n * hidden * 4 * 2
-    v = config.validation_episodes
-    validation = v * cap * (4 + 2) + v * t * (1 + 8 + 4) + v * (4 * (d + 1) + 8) + v * hidden * 4 * 2
-    per_env = NATIVE_ENV_BYTES if native_vector_env else SYNC_ENV_BYTES
-    return {"networks": networks, "rollout": rollout, "validation": validation, "envs": (n + v) * per_env}
-
-
-def machine_memory() -> int | None:
-    """This machine's memory in bytes: physical RAM, or a cgroup's limit when lower."""
-    try:
-        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        total = None
-    for limit_file in ("/sys/fs/cgroup/memory.max", "/sys/fs/cgroup/memory/memory.limit_in_bytes"):
-        try:
-            text = Path(limit_file).read_text().strip()
-        except OSError:
-            continue
-        if text.isdigit() and (total is None or int(text) < total):
-            total = int(text)
-    return total
-
-
-def machine_cpus() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
-def gib(n: float) -> str:
-    if n >= 1 << 40:
-        return f"{n / (1 << 40):.3g} TiB"
-    return f"{n / (1 << 30):.1f} GiB"
-
-
-SIZE_FIELDS = ("repetitions", "update_every", "validation_episodes", "hidden")  # what memory_estimate grows with
-
-
-def check_resources(config: TrainConfig, env: Any, source: str = "config", at_once: int = 1) -> None:
-    """Refuse, before any work, a config whose trainer cannot fit this machine: its estimated
-    peak memory (memory_estimate; `at_once` trainers side by side, e.g. a local Ray's
-    concurrent trials) beyond the machine's memory, or more threads than it has CPUs.
-    `env` is an engine.envs.EnvInfo. Time is never a reason: a long run is the user's choice.
-    The message names the size field whose default would shrink the estimate most."""
-    cpus = machine_cpus()
-    if config.threads > cpus:
-        raise ConfigError(f"{source}: threads: {config.threads} is more than this machine's {cpus} CPUs")
-    have = machine_memory()
-
-    def total(cfg: TrainConfig) -> int:
-        parts = memory_estimate(cfg, env.obs_dim, env.n_actions, env.max_episode_steps,
-                                getattr(env, "native_vector_env", False))
-        return (parts["networks"] + max(parts["rollout"], parts["validation"]) + parts["envs"]) * at_once
-
-    need = total(config)
-    if have is None or need <= have:
-        return
-    defaults = {name: TrainConfig.model_fields[name].default for name in SIZE_FIELDS}
-    defaults["update_every"] = SELECTED_SETS[config.algo]["update_every"]
-    field = min(SIZE_FIELDS, key=lambda name: total(config.model_copy(update={name: defaults[name]})))
-    what = {"repetitions": f"{config.repetitions} repetitions x {config.update_every} episodes per update",
-            "update_every": f"{config.update_every} episodes per update x {config.repetitions} repetitions",
-            "validation_episodes": f"{config.validation_episodes} episodes played at once",
-            "hidden": f"layers {short_repr(config.hidden)} x {config.repetitions} repetitions"}[field]
-    steps = env.max_episode_steps or f"at least {ROLLOUT_CAP}"
-    times = f", {at_once} trials at once" if at_once > 1 else ""
-    raise ConfigError(f"{source}: {field}: {what} need an estimated {gib(need)} of memory ({steps} steps per "
-                      f"episode{times}), more than this machine's {gib(have)}")

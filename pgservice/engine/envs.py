@@ -1,63 +1,215 @@
-"""Gymnasium vector environments for rollouts, and the checks that an env id can be used."""
+"""Vector environments for rollouts, and the checks that an env id can be used.
+
+Any Gymnasium env with a flat Box observation and a Discrete or Box action space, named by
+its id or, for a user's own env, `module:EnvName-v0` (the module is imported first: that
+is code execution by design, and every Ray node needs the package installed).
+
+Backends (config `env_backend`): `gymnasium` takes gymnasium.make_vec, which uses the env's
+own vectorised class where it has one (CartPole's numpy CartPoleVectorEnv) and a
+SyncVectorEnv otherwise; `envpool` takes EnvPool's C++ vector envs (the optional extra
+`pgservice[envpool]`); `auto` takes the env's own vectorised class where it has one, else
+EnvPool where it is installed and knows the id, else SyncVectorEnv.
+"""
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import dataclass
+from functools import lru_cache
 
 import gymnasium as gym
 import numpy as np
 
 from pgservice.engine.config import ConfigError
 
+BACKENDS = ("auto", "gymnasium", "envpool")
+# Extras that provide an env's physics, by a word of its entry point.
+EXTRAS = {"box2d": ("Box2D", "box2d"), "mujoco": ("MuJoCo", "mujoco")}
+
 
 @dataclass(frozen=True)
 class EnvInfo:
     env_id: str
     obs_dim: int
-    n_actions: int
+    n_actions: int  # Discrete: the number of actions; Box: the action dimension
     max_episode_steps: int | None
     native_vector_env: bool = False  # gym.make_vec uses the env's own vector class (CartPole), not SyncVectorEnv
+    action_kind: str = "discrete"  # or "box"
+    action_low: tuple[float, ...] = ()
+    action_high: tuple[float, ...] = ()
+    action_start: int = 0  # Discrete(n, start)
+    reward_threshold: float | None = None
+    backend: str = "gymnasium"  # the resolved backend: gymnasium or envpool
+
+    @property
+    def continuous(self) -> bool:
+        return self.action_kind == "box"
 
 
-def describe_env(env_id: str) -> EnvInfo:
-    """Check that env_id exists with a Box observation and a Discrete action space."""
+def _import_module(env_id: str) -> str:
+    """Import the module of a 'module:EnvName-v0' id (it registers the env); the registered id."""
+    if ":" not in env_id:
+        return env_id
+    module, name = env_id.split(":", 1)
     try:
-        spec = gym.spec(env_id)
+        importlib.import_module(module)
+    except Exception as err:  # noqa: BLE001 - a user's module can fail in any way
+        raise ConfigError(f"env: cannot import {module!r} for {env_id!r} ({type(err).__name__}: "
+                          f"{' '.join(str(err).split())[:160]})") from None
+    return name
+
+
+def env_spec(env_id: str) -> gym.envs.registration.EnvSpec:
+    name = _import_module(env_id)
+    try:
+        return gym.spec(name)
     except gym.error.Error as err:
         raise ConfigError(f"env: unknown Gymnasium id {env_id!r} ({type(err).__name__})") from None
+
+
+def reward_threshold(env_id: str) -> float | None:
+    """Gymnasium's reward_threshold for the env, or None."""
+    value = env_spec(env_id).reward_threshold
+    return None if value is None else float(value)
+
+
+def _missing_extra(env_id: str, spec, err: Exception) -> ConfigError:
+    entry = str(spec.entry_point).lower()
+    for word, (what, extra) in EXTRAS.items():
+        if word in entry:
+            return ConfigError(f"env: {env_id} needs {what}, which is not installed: pip install 'pgservice[{extra}]'")
+    return ConfigError(f"env: {env_id} needs a package that is not installed: {' '.join(str(err).split())[:200]}")
+
+
+def _space_name(space: gym.Space) -> str:
+    return f"{type(space).__name__}{tuple(space.shape) if getattr(space, 'shape', None) else ''}"
+
+
+@lru_cache(maxsize=64)
+def describe_env(env_id: str, backend: str = "auto") -> EnvInfo:
+    """Check that env_id can be trained on and say how: its spaces, time limit and backend."""
+    spec = env_spec(env_id)
     try:
         env = gym.make(env_id)
+    except gym.error.DependencyNotInstalled as err:
+        raise _missing_extra(env_id, spec, err) from None
+    except ImportError as err:
+        raise _missing_extra(env_id, spec, err) from None
     except Exception as err:  # noqa: BLE001 - any failure to build the env is bad input
         raise ConfigError(f"env: cannot make {env_id!r}: {err}".splitlines()[0]) from None
     try:
         obs_space, act_space = env.observation_space, env.action_space
     finally:
         env.close()
-    if not isinstance(act_space, gym.spaces.Discrete):
-        kind = type(act_space).__name__
-        raise ConfigError(f"env: {env_id!r} has a {kind} action space; pgservice needs Discrete")
     if not isinstance(obs_space, gym.spaces.Box) or len(obs_space.shape) != 1:
-        raise ConfigError(f"env: {env_id!r} needs a flat Box observation space")
-    return EnvInfo(env_id, int(obs_space.shape[0]), int(act_space.n), spec.max_episode_steps,
-                   spec.vector_entry_point is not None)
+        what = "images" if isinstance(obs_space, gym.spaces.Box) and len(obs_space.shape) >= 2 else "not a flat Box"
+        raise ConfigError(f"env: {env_id} has {_space_name(obs_space)} observations ({what}); pgservice needs a flat "
+                          "Box vector: register a wrapped env (e.g. FlattenObservation) and pass its id")
+    low = high = ()
+    start = 0
+    if isinstance(act_space, gym.spaces.Discrete):
+        kind, n = "discrete", int(act_space.n)
+        start = int(act_space.start)
+    elif isinstance(act_space, gym.spaces.Box) and len(act_space.shape) == 1:
+        kind, n = "box", int(act_space.shape[0])
+        low, high = tuple(float(x) for x in act_space.low), tuple(float(x) for x in act_space.high)
+    else:
+        raise ConfigError(f"env: {env_id} has a {_space_name(act_space)} action space; pgservice needs Discrete or a "
+                          "flat Box")
+    native = spec.vector_entry_point is not None
+    resolved = resolve_backend(env_id, backend, native)
+    return EnvInfo(env_id, int(obs_space.shape[0]), n, spec.max_episode_steps, native and resolved == "gymnasium",
+                   kind, low, high, start, None if spec.reward_threshold is None else float(spec.reward_threshold),
+                   resolved)
+
+
+def _envpool():
+    try:
+        import envpool
+    except ImportError:
+        return None
+    return envpool
+
+
+@lru_cache(maxsize=1)
+def envpool_ids() -> frozenset[str]:
+    envpool = _envpool()
+    return frozenset() if envpool is None else frozenset(envpool.list_all_envs())
+
+
+def resolve_backend(env_id: str, backend: str, native: bool) -> str:
+    if backend not in BACKENDS:
+        raise ConfigError(f"env_backend: {backend!r} is not one of {', '.join(BACKENDS)}")
+    if backend == "gymnasium":
+        return backend
+    if backend == "envpool":
+        if _envpool() is None:
+            raise ConfigError(f"env_backend: envpool is not installed (for {env_id}): pip install 'pgservice[envpool]', "
+                              "or use env_backend auto or gymnasium")
+        if ":" in env_id or env_id not in envpool_ids():
+            raise ConfigError(f"env_backend: EnvPool has no {env_id}; use env_backend auto or gymnasium")
+        return backend
+    if native or ":" in env_id or env_id not in envpool_ids():
+        return "gymnasium"
+    return "envpool"
+
+
+class EnvPoolVector:
+    """EnvPool's vector env behind the interface the rollout uses (reset(seed), step).
+
+    EnvPool fixes its seeds when an env is made, so reset(seed) makes the env anew with that
+    seed (about 1.5 ms for 50 Acrobot envs): every rollout starts from its own seed, exactly
+    as Gymnasium's reset(seed=...) does, and a run resumed from a checkpoint plays the same
+    episodes. Autoreset is NEXT_STEP, as in Gymnasium.
+    """
+
+    def __init__(self, env_id: str, num_envs: int, threads: int = 1) -> None:
+        self.env_id, self.num_envs, self.threads = env_id, int(num_envs), int(threads)
+        self._env = self._make(0)
+        self.single_action_space = self._env.action_space
+        self.single_observation_space = self._env.observation_space
+        self._discrete = isinstance(self.single_action_space, gym.spaces.Discrete)
+
+    def _make(self, seed: int):
+        import envpool
+
+        return envpool.make(self.env_id, env_type="gymnasium", num_envs=self.num_envs, seed=int(seed),
+                            num_threads=self.threads)
+
+    def reset(self, seed: int | None = None, options=None):
+        if seed is not None:
+            self._env.close()
+            self._env = self._make(seed)
+        obs, info = self._env.reset()
+        return obs, info
+
+    def step(self, actions: np.ndarray):
+        if self._discrete:
+            actions = actions.astype(np.int32, copy=False)
+        return self._env.step(actions)
+
+    def close(self) -> None:
+        self._env.close()
 
 
 class VectorEnvPool:
     """Vector envs of the sizes a trainer asks for, built once each and reused.
 
-    `gym.make_vec` takes the env's own vectorised entry point where it has one (CartPole's
-    numpy CartPoleVectorEnv) and a SyncVectorEnv otherwise. Autoreset is NEXT_STEP: the obs
-    returned at a done step is the final observation; later steps are masked by the rollout.
+    Autoreset is NEXT_STEP: the obs returned at a done step is the final observation; later
+    steps are masked by the rollout.
     """
 
-    def __init__(self, env_id: str) -> None:
-        self.env_id = env_id
-        self._envs: dict[int, gym.vector.VectorEnv] = {}
+    def __init__(self, env_id: str, backend: str = "gymnasium", threads: int = 1) -> None:
+        self.env_id, self.backend, self.threads = env_id, backend, threads
+        self._envs: dict[int, gym.vector.VectorEnv | EnvPoolVector] = {}
 
-    def get(self, num_envs: int) -> gym.vector.VectorEnv:
+    def get(self, num_envs: int):
         env = self._envs.get(num_envs)
         if env is None:
-            env = gym.make_vec(self.env_id, num_envs=num_envs)
+            if self.backend == "envpool":
+                env = EnvPoolVector(self.env_id, num_envs, self.threads)
+            else:
+                env = gym.make_vec(self.env_id, num_envs=num_envs)
             self._envs[num_envs] = env
         return env
 

@@ -8,7 +8,11 @@ each repetition owns its slice of the batched parameters.
 
 from __future__ import annotations
 
+import math
+
 import torch
+
+LOG_2PI = math.log(2.0 * math.pi)
 
 
 def log_probs(logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
@@ -21,6 +25,16 @@ def log_probs(logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         sign = 1.0 - 2.0 * actions.to(logits.dtype)
         return -torch.nn.functional.softplus(sign * (logits[..., 1] - logits[..., 0]))
     return torch.log_softmax(logits, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+
+
+def gaussian_log_prob(mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
+    """log N(a; mean, diag(std^2)) summed over the last (action) axis: [..., A] -> [...].
+
+    std broadcasts against mean (one per repetition and dimension, [R, 1, A]); it carries a
+    gradient when it is learned (DiagonalGaussian, action_std: learned).
+    """
+    z = (actions - mean) / std
+    return (-0.5 * z * z - torch.log(std) - 0.5 * LOG_2PI).sum(-1)
 
 
 def _per_repetition_mean(x: torch.Tensor, trajectories: int | None) -> torch.Tensor:

@@ -18,10 +18,15 @@ from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
-from scipy.special import expit
 
+from pgservice.engine.distributions import (  # noqa: F401 - TwoActionSampler, two_action_actions: re-exported
+    ActionDistribution,
+    Categorical,
+    StepActor,
+    TwoActionSampler,
+    two_action_actions,
+)
 from pgservice.engine.envs import seed_for
-from pgservice.engine.policy import explore_probabilities, sample_actions, softmax_numpy
 
 
 @dataclass
@@ -29,7 +34,7 @@ class Rollout:
     """One update's trajectories. obs has T+1 steps: obs[..., L, :] is the final observation."""
 
     obs: np.ndarray  # [R, f, T+1, obs_dim] float32
-    actions: np.ndarray  # [R, f, T] int64
+    actions: np.ndarray  # [R, f, T] int64 (Discrete) or [R, f, T, A] float32 (Box, unclipped)
     rewards: np.ndarray  # [R, f, T] float32
     lengths: np.ndarray  # [R, f] int64
     terminated: np.ndarray  # [R, f] bool: ended by termination (False: truncation)
@@ -52,110 +57,29 @@ class Rollout:
 LogitsFn = Callable[[np.ndarray], np.ndarray]
 
 
-DRAW_CHUNK = 64  # steps of random numbers drawn per call; fixed, so runs are reproducible
 DONE_CHECK = 4  # steps between checks that every env has finished its episode
 
 
-def two_action_actions(
-    gap: np.ndarray, one_plus_g0: np.ndarray | None, g1: np.ndarray | None, uniform: np.ndarray
-) -> np.ndarray:
-    """The exploration rule and sampling of policy.py, unrolled for two actions (CartPole).
+class _FunctionPolicy:
+    """A logits function (and optionally a gap function) in NumpyPolicy's shape, for play's
+    callers that pass functions: logits take the observations without the ones column."""
 
-    With p1 = sigmoid(l1 - l0) and g ~ N(0, sigma): w0 = max(1 - p1 + g0, 0),
-    w1 = max(p1 + g1, 0), action 1 iff u * (w0 + w1) >= w0 (inverse-CDF sampling from the
-    unnormalised weights); without noise (one_plus_g0 None) the clean policy. Where both
-    weights clip to zero the clean probabilities are used, as in explore_probabilities.
-    The same rule as the general path; the two may differ in the last floating-point bits.
-    """
-    p1 = expit(gap)
-    if one_plus_g0 is None:
-        return (uniform >= 1.0 - p1).astype(np.int64)
-    w0 = np.maximum(one_plus_g0 - p1, 0.0)
-    w1 = np.maximum(p1 + g1, 0.0)
-    total = w0 + w1
-    dead = total <= 0.0
-    if dead.any():
-        w0 = np.where(dead, 1.0 - p1, w0)
-        total = np.where(dead, 1.0, total)
-    return (uniform * total >= w0).astype(np.int64)
+    def __init__(self, logits_fn: LogitsFn, gap_fn: LogitsFn | None) -> None:
+        self._logits, self._gap = logits_fn, gap_fn
 
+    def logits(self, x: np.ndarray) -> np.ndarray:
+        return self._logits(x[..., :-1])
 
-class TwoActionSampler:
-    """two_action_actions for one rollout's shape [R, N], as one comparison per step.
-
-    For fixed draws (g0, g1, u) and weights that cannot both clip (1 + g0 + g1 > 0), the
-    rule picks action 1 exactly when p1 >= thr = 1 + g0 - u (1 + g0 + g1): where w1 clips
-    thr > p1, where w0 clips thr <= p1, and in between it is u (w0 + w1) >= w0 solved for
-    p1. With p1 = sigmoid(gap) that is gap >= logit(thr), so each chunk of DRAW_CHUNK steps
-    turns its draws into thresholds on the logit gap and a step costs one comparison. A
-    chunk where both weights can clip (large sigma) takes the explicit rule instead.
-    Without noise the clean policy is gap >= logit(1 - u). Decisions agree with
-    two_action_actions except within rounding of a threshold (test_policy.py).
-    """
-
-    def __init__(self, rng: np.random.Generator, shape: tuple[int, int], sigma: np.ndarray | None) -> None:
-        self.rng, self.shape, self.sigma = rng, shape, sigma  # sigma [R, 1, 1] or None
-        self.i = DRAW_CHUNK
-
-    def _draw(self) -> None:
-        self.i = 0
-        self.explicit = None
-        if self.sigma is None:
-            self.threshold = _logit(1.0 - self.rng.random((DRAW_CHUNK, *self.shape)))
-            return
-        noise = self.rng.standard_normal((DRAW_CHUNK, *self.shape, 2))
-        noise *= self.sigma  # g ~ N(0, sigma), one sigma per repetition
-        uniform = self.rng.random((DRAW_CHUNK, *self.shape))
-        one_plus_g0 = noise[..., 0] + 1.0
-        g1 = noise[..., 1]
-        total = one_plus_g0 + g1
-        if total.min() <= 0.0:  # both weights may clip somewhere in this chunk
-            self.explicit = (one_plus_g0, g1, uniform)
-            return
-        total *= uniform
-        np.subtract(one_plus_g0, total, out=total)
-        np.clip(total, 0.0, 1.0, out=total)
-        self.threshold = _logit(total)
-
-    def __call__(self, gap: np.ndarray, out: np.ndarray) -> None:
-        """Write the actions for the logit gaps [R, N] into out (integer, [R, N])."""
-        if self.i == DRAW_CHUNK:
-            self._draw()
-        i = self.i
-        self.i += 1
-        if self.explicit is not None:
-            one_plus_g0, g1, uniform = self.explicit
-            out[...] = two_action_actions(gap, one_plus_g0[i], g1[i], uniform[i])
-        else:
-            np.greater_equal(gap, self.threshold[i], out=out, casting="unsafe")
-
-
-class _GeneralSampler:
-    """Softmax, the exploration rule and inverse-CDF sampling for any number of actions."""
-
-    def __init__(self, rng: np.random.Generator, shape: tuple[int, int], n_actions: int, sigma) -> None:
-        self.rng, self.shape, self.n_actions, self.sigma = rng, shape, n_actions, sigma
-        self.i = DRAW_CHUNK
-
-    def __call__(self, logits: np.ndarray) -> np.ndarray:
-        if self.i == DRAW_CHUNK:
-            self.i = 0
-            self.noise = None
-            if self.sigma is not None:
-                self.noise = self.rng.standard_normal((DRAW_CHUNK, *self.shape, self.n_actions))
-                self.noise *= self.sigma
-            self.uniform = self.rng.random((DRAW_CHUNK, *self.shape))
-        i = self.i
-        self.i += 1
-        probs = softmax_numpy(np.array(logits, dtype=np.float64))
-        if self.noise is not None:
-            probs = explore_probabilities(probs, 1.0, self.noise[i])
-        return sample_actions(probs, self.uniform[i])
+    def gap(self, x: np.ndarray) -> np.ndarray:
+        if self._gap is not None:
+            return self._gap(x)
+        out = self._logits(x[..., :-1])
+        return out[..., 1] - out[..., 0]
 
 
 def play(
     env: gym.vector.VectorEnv,
-    logits_fn: LogitsFn,
+    actor: StepActor | LogitsFn,
     repetitions: int,
     per_repetition: int,
     rng: np.random.Generator,
@@ -163,41 +87,38 @@ def play(
     greedy: bool = False,
     record: bool = True,
     gap_fn: LogitsFn | None = None,
+    distribution: ActionDistribution | None = None,
 ) -> Rollout:
     """Play one episode in each of repetitions*per_repetition envs of `env`.
 
-    logits_fn maps obs [R, N, d] to logits [R, N, A]; for two actions gap_fn, if given,
-    maps obs with a column of ones appended, [R, N, d+1], to l1 - l0 [R, N] and is used
-    instead (NumpyPolicy.gap). With sigma ([R]) the report's
-    exploration rule applies (noise on probabilities, then sample); without it actions are
-    sampled from the clean policy, or taken greedily. Steps continue until every env has
-    finished its first episode; what an env does after that is never recorded as valid.
+    `actor` is a distribution's StepActor (distributions.py), built for this rollout's
+    shape [R, N] from the networks of this moment; `distribution` says what the env is sent
+    (a Box action clipped to its bounds) and the recorded action's shape. A plain logits
+    function is also taken, for a Discrete env: logits_fn maps obs [R, N, d] to logits
+    [R, N, A] (for two actions gap_fn, if given, maps obs with a column of ones appended to
+    l1 - l0), with sigma ([R]) the report's exploration rule, without it the clean policy
+    (or, greedy, its most probable action). Steps continue until every env has finished its
+    first episode; what an env does after that is never recorded as valid.
     """
     n = repetitions * per_repetition
     shape = (repetitions, per_repetition)
     assert env.num_envs == n, (env.num_envs, n)
+    if distribution is None:
+        distribution = Categorical(int(env.single_action_space.n))
+    if not isinstance(actor, StepActor):
+        mode = "greedy" if greedy else ("explore" if sigma is not None else "sample")
+        actor = distribution.step_actor(_FunctionPolicy(actor, gap_fn), rng, shape, mode, sigma)
     obs, _ = env.reset(seed=seed_for(rng))
     obs_dim = obs.shape[-1]
-    n_actions = int(env.single_action_space.n)
-    sig = None if sigma is None else np.asarray(sigma, dtype=np.float64).reshape(-1, 1, 1)
-    two = n_actions == 2
-    if two and gap_fn is None:
-        def gap_fn(o: np.ndarray, _logits=logits_fn) -> np.ndarray:
-            out = _logits(o[..., :-1])
-            return out[..., 1] - out[..., 0]
-    if greedy:
-        sampler = None
-    elif two:
-        sampler = TwoActionSampler(rng, shape, sig)
-    else:
-        sampler = _GeneralSampler(rng, shape, n_actions, sig)
+    act_shape, act_dtype = distribution.action_shape, distribution.action_dtype
+    clip = distribution.to_env if distribution.transforms else None
 
     cap = 512
     # obs_buf[t] is the input of step t with a column of ones appended, so the policy can
     # read it in place with its first bias folded in (policy.NumpyPolicy); without a record
     # one slot is reused.
     obs_buf = np.ones((cap + 1 if record else 1, n, obs_dim + 1), dtype=np.float32)
-    act_buf = np.empty((cap if record else 1, n), dtype=np.int64)
+    act_buf = np.empty((cap if record else 1, n, *act_shape), dtype=act_dtype)
     rew_buf = np.empty((cap, n), dtype=np.float32)
     done_buf = np.empty((cap, n), dtype=bool)
     term_buf = np.empty((cap, n), dtype=bool)
@@ -214,17 +135,8 @@ def play(
         slot = t if record else 0
         x = obs_buf[slot].reshape(repetitions, per_repetition, obs_dim + 1)
         actions = act_buf[slot]
-        if two:
-            gap = gap_fn(x)
-            if greedy:
-                np.greater(gap, 0.0, out=actions.reshape(shape), casting="unsafe")
-            else:
-                sampler(gap, actions.reshape(shape))
-        elif greedy:
-            np.copyto(actions, logits_fn(x[..., :obs_dim]).argmax(-1).reshape(n))
-        else:
-            np.copyto(actions, sampler(logits_fn(x[..., :obs_dim])).reshape(n))
-        obs, reward, term, trunc, _ = env.step(actions)
+        actor(x, actions)
+        obs, reward, term, trunc, _ = env.step(actions if clip is None else clip(actions))
         rew_buf[t] = reward
         term_buf[t] = term
         done = done_buf[t]
@@ -242,10 +154,10 @@ def play(
     terminated = term_buf[first_done, np.arange(n)]
     if record:
         obs_out = obs_buf[: horizon + 1, :, :obs_dim].transpose(1, 0, 2).reshape(*shape, horizon + 1, obs_dim)
-        act_out = act_buf[:horizon].T.reshape(*shape, horizon)
+        act_out = act_buf[:horizon].swapaxes(0, 1).reshape(*shape, horizon, *act_shape)
     else:
         obs_out = np.zeros((*shape, 0, obs_dim), dtype=np.float32)
-        act_out = np.zeros((*shape, 0), dtype=np.int64)
+        act_out = np.zeros((*shape, 0, *act_shape), dtype=act_dtype)
     return Rollout(
         obs=obs_out,
         actions=act_out,
@@ -253,14 +165,6 @@ def play(
         lengths=lengths.reshape(shape),
         terminated=terminated.reshape(shape),
     )
-
-
-def _logit(p: np.ndarray) -> np.ndarray:
-    """log(p / (1 - p)) in place, -inf at 0 and inf at 1 (scipy's logit is 10x slower here)."""
-    with np.errstate(divide="ignore"):
-        q = np.subtract(1.0, p)
-        np.divide(p, q, out=p)
-        return np.log(p, out=p)
 
 
 def _grow(buf: np.ndarray, size: int, fill: float = 0.0) -> np.ndarray:

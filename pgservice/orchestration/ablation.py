@@ -15,11 +15,11 @@ from pgservice.engine.config import (
     ConfigError,
     TrainConfig,
     build_config,
-    check_resources,
     load_yaml,
     section,
     short_repr,
 )
+from pgservice.engine.resources import check_resources
 
 PLAN_FILE_KEYS = frozenset({"repetitions", "fixed", "variants"})
 VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")

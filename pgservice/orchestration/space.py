@@ -27,11 +27,10 @@ from pgservice.engine.config import (
     ConfigError,
     TrainConfig,
     build_config,
-    check_resources,
     load_yaml,
-    memory_estimate,
     section,
 )
+from pgservice.engine.resources import check_resources, memory_estimate
 from pgservice.strict_json import plain
 
 DISTRIBUTIONS = ("grid", "uniform", "loguniform", "randint")

@@ -105,9 +105,9 @@ def test_sigma_anneals_once_per_update():
 
 
 def _one_update(cfg, chunk_rows, monkeypatch):
-    import pgservice.engine.trainer as trainer_module
+    import pgservice.engine.update as update_module
 
-    monkeypatch.setattr(trainer_module, "UPDATE_CHUNK_ROWS", chunk_rows)
+    monkeypatch.setattr(update_module, "UPDATE_CHUNK_ROWS", chunk_rows)
     trainer = Trainer(cfg)
     policy = trainer.actor.numpy_policy()
     from pgservice.engine.rollout import play
@@ -115,7 +115,7 @@ def _one_update(cfg, chunk_rows, monkeypatch):
     env = trainer.pool.get(cfg.repetitions * cfg.update_every)
     roll = play(env, policy.logits, cfg.repetitions, cfg.update_every, np.random.default_rng(4),
                 sigma=np.full(cfg.repetitions, 0.1), gap_fn=policy.gap)
-    a, c = trainer._update(roll)
+    a, c = update_module.update(roll, trainer.rule, trainer.dist, trainer.actor, trainer.critic)
     trainer.pool.close()
     nets = [trainer.actor] + ([trainer.critic] if trainer.critic else [])
     # the accumulated gradients (Adam's first step moves by ~lr * sign(g) only)
