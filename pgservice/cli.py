@@ -21,7 +21,14 @@ from pgservice.console import print_report as _print_report
 from pgservice.console import quiet as _quiet
 from pgservice.console import resume_command as _resume_command
 from pgservice.engine.config import ALGOS, ConfigError, build_config, train_values_from_file
-from pgservice.paths import config_file, default_space_file, experiment_name, output_file, writable_dir
+from pgservice.paths import (
+    config_file,
+    default_experiment,
+    default_space_file,
+    experiment_name,
+    output_file,
+    writable_dir,
+)
 
 app = typer.Typer(
     add_completion=False,
@@ -62,7 +69,8 @@ def train(
     config: Optional[Path] = typer.Option(None, "--config", help="YAML file (e.g. tune_configs/reinforce.yaml); flags override it"),
     output: Optional[Path] = typer.Option(None, help="write the summary JSON here"),
     tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
-    experiment: str = typer.Option("pgservice-train", help="MLflow experiment name"),
+    experiment: Optional[str] = typer.Option(None, help="MLflow experiment name [pgservice-train, or "
+                                             "pgservice-train-<env> off CartPole-v1]"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live progress display"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic as MLflow models"),
     verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
@@ -71,14 +79,14 @@ def train(
     """Train one hyperparameter set, all repetitions in one process, tracked in MLflow."""
     _quiet(verbose)
     cfg = merged_config(config, config_values(values))
-    experiment_name(experiment)
+    experiment = experiment_name(experiment) if experiment is not None else default_experiment("train", cfg.env)
     output = output_file(output)
 
-    from pgservice.engine.envs import describe_env
     from pgservice.engine.resources import check_resources
+    from pgservice.engine.trainer import check_env
     from pgservice.tracking.store import check_reachable, resolve_tracking_uri
 
-    env_info = describe_env(cfg.env)
+    env_info = check_env(cfg)
     check_resources(cfg, env_info)
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
@@ -97,8 +105,11 @@ def train(
 @app.command()
 def tune(
     algo: Optional[str] = typer.Option(None, help="reinforce or actor-critic (with --resume: the sweep's)"),
+    env: Optional[str] = typer.Option(None, help="Gymnasium id or module:id; its preset's space is the default "
+                                                 "[the space's env, CartPole-v1]"),
     search: str = typer.Option("random", help="random (the report's grids) or optuna (TPE)"),
-    space: Optional[Path] = typer.Option(None, "--space", help="search-space YAML [tune_configs/<algo>.yaml]"),
+    space: Optional[Path] = typer.Option(None, "--space", help="search-space YAML [the env's preset "
+                                                               "tune_configs/envs/<env>.yaml, else tune_configs/<algo>.yaml]"),
     num_samples: int = typer.Option(10, "--num-samples", help="hyperparameter sets to try"),
     repetitions: int = typer.Option(5, help="repetitions per set"),
     budget: Optional[int] = typer.Option(None, help=field_help("budget")),
@@ -129,8 +140,8 @@ def tune(
 
     _quiet(verbose)
 
-    from pgservice.engine.envs import describe_env
     from pgservice.engine.resources import machine_cpus
+    from pgservice.engine.trainer import check_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
     from pgservice.orchestration.search import check_search
     from pgservice.orchestration.space import check_space_resources, load_space, point_to_config
@@ -166,12 +177,13 @@ def tune(
         check_ray_address(address)
         init_ray(address)
     else:
-        file = space or default_space_file(algo)
+        file = space or default_space_file(algo, env)
         sp = load_space(file, algo)
-        overrides = {k: v for k, v in {"budget": budget, "validation_episodes": validation_episodes}.items() if v is not None}
+        overrides = {k: v for k, v in {"budget": budget, "validation_episodes": validation_episodes,
+                                       "env": env}.items() if v is not None}
         first = {d.name: d.values[0] for d in sp.dimensions}
         cfg = point_to_config(sp, first, {**overrides, "repetitions": repetitions, "seed": seed})
-        describe_env(cfg.env)
+        check_env(cfg)
         if name is not None:
             sweep_name(name, "--name")
         if experiment is not None:
@@ -188,7 +200,7 @@ def tune(
             _fail(f"--name: a sweep named {new_name!r} exists in {storage}; use --resume {new_name} or another name")
         fields = dict(name=new_name, algo=algo, space_file=str(Path(file).resolve()), search=search,
                       num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
-                      tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
+                      tracking_uri=uri, experiment=experiment or default_experiment("tune", cfg.env, algo), storage=str(storage),
                       log_models=log_models, max_failures=max_failures, max_concurrent=max_concurrent,
                       command=" ".join(sys.argv), **trial_settings)
         spec = open_study(fields, sp.describe(), sp.fixed, address)

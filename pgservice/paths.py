@@ -8,7 +8,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pgservice.engine.config import ConfigError
+from pgservice.engine.config import REPORT_ENV, ConfigError
 
 CONFIGS_ENV = "PGSERVICE_CONFIGS"  # the image sets it: where its copy of tune_configs/ is
 
@@ -57,8 +57,25 @@ def config_file(name: str, flag: str = "--config") -> Path:
     raise ConfigError(f"{flag}: no {name} in {', '.join(str(c) for c in places)}; pass {flag} FILE")
 
 
-def default_space_file(algo: str) -> Path:
+def default_space_file(algo: str, env: str | None = None) -> Path:
+    """The search space `tune` uses without --space: the env's preset where it has one for
+    the algorithm (tune_configs/envs/<env>.yaml), else the report's grids for the algorithm."""
+    from pgservice.engine.presets import load_preset, preset_file
+
+    if env is not None:
+        preset = load_preset(env)
+        if preset is not None and preset.get(algo, {}).get("space"):
+            return preset_file(env)
     return config_file("reinforce.yaml" if algo == "reinforce" else "actor_critic.yaml", flag="--space")
+
+
+def default_experiment(command: str, env: str, algo: str | None = None) -> str:
+    """`pgservice-<command>[-<env>][-<algo>]`: the env id only where it is not the report's
+    (CartPole-v1 keeps pgservice-tune-reinforce and pgservice-train)."""
+    from pgservice.engine.presets import registered_id
+
+    parts = ["pgservice", command] + ([registered_id(env)] if env != REPORT_ENV else []) + ([algo] if algo else [])
+    return "-".join(parts)
 
 
 # -- names that become paths -----------------------------------------------------------------

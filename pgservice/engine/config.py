@@ -20,6 +20,8 @@ SELECTED_SETS: dict[str, dict[str, float | int]] = {
 }
 
 
+REPORT_ENV = "CartPole-v1"  # the report's env: its defaults, names and report columns are the report's
+
 # The report's letters for two fields, used wherever a set is named for people.
 FIELD_LETTERS = {"update_every": "f", "depth": "n"}
 
@@ -58,8 +60,8 @@ class TrainConfig(BaseModel):
     update_every: int | None = Field(None, ge=1, description="f: trajectories per update")
     depth: int | None = Field(None, ge=1, description="n: bootstrap depth (actor-critic)")
     anneal: float = Field(0.996, gt=0.0, le=1.0, description="epsilon: sigma <- eps*sigma per update")
-    lr_actor: float = Field(1e-3, gt=0.0, description="Adam learning rate of the actor")
-    lr_critic: float = Field(1e-3, gt=0.0, description="Adam learning rate of the critic")
+    lr_actor: float = Field(1e-3, ge=0.0, description="Adam learning rate of the actor (0: a control that never learns)")
+    lr_critic: float = Field(1e-3, ge=0.0, description="Adam learning rate of the critic")
     hidden: tuple[Annotated[int, Field(ge=1)], ...] = Field(
         (64,), min_length=1, max_length=HIDDEN_LAYERS_MAX, description="hidden layer sizes (ReLU)")
     truncation: Literal["bootstrap", "cut"] = Field(

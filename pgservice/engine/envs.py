@@ -14,6 +14,7 @@ EnvPool where it is installed and knows the id, else SyncVectorEnv.
 from __future__ import annotations
 
 import importlib
+import warnings
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -173,8 +174,10 @@ class EnvPoolVector:
     def _make(self, seed: int):
         import envpool
 
-        return envpool.make(self.env_id, env_type="gymnasium", num_envs=self.num_envs, seed=int(seed),
-                            num_threads=self.threads)
+        with warnings.catch_warnings():  # EnvPool's float64 Box bounds: Gymnasium warns it casts them
+            warnings.simplefilter("ignore")
+            return envpool.make(self.env_id, env_type="gymnasium", num_envs=self.num_envs, seed=int(seed),
+                                num_threads=self.threads)
 
     def reset(self, seed: int | None = None, options=None):
         if seed is not None:

@@ -64,11 +64,11 @@ def check_plan_resources(plan: AblationPlan, overrides: dict[str, Any], at_once:
     """Before an ablation starts: every variant's env exists with the right spaces and its
     trainer (`at_once` side by side, the most a local Ray runs together) fits this machine
     (check_resources; at_once None: the trials run on a cluster, only the envs are checked)."""
-    from pgservice.engine.envs import describe_env
+    from pgservice.engine.trainer import check_env
 
     for variant in plan.variants:
         cfg = plan.config(variant, overrides)
-        info = describe_env(cfg.env)
+        info = check_env(cfg)
         if at_once is None:
             continue
         check_resources(cfg, info, source=f"{plan.source}: {variant}",

@@ -30,6 +30,7 @@ from pgservice.engine.config import (
     load_yaml,
     section,
 )
+from pgservice.engine.presets import PRESET_KEYS
 from pgservice.engine.resources import check_resources, memory_estimate
 from pgservice.strict_json import plain
 
@@ -57,8 +58,12 @@ class SearchSpace:
 
 def load_space(path: Path, algo: str | None = None) -> SearchSpace:
     """Read and validate a tune_configs file; every problem is one ConfigError line."""
-    data = load_yaml(path, SPACE_FILE_KEYS)
+    data = load_yaml(path)
     src = str(path)
+    if PRESET_KEYS.issuperset(data) and "env" in data:
+        data = preset_section(data, algo, src)
+    else:
+        load_yaml(path, SPACE_FILE_KEYS)  # only a space file's own top-level fields
     file_algo = data.get("algo")
     if algo is not None and file_algo is not None and file_algo != algo:
         raise ConfigError(f"{src}: algo is {file_algo!r} but --algo is {algo!r}")
@@ -106,6 +111,21 @@ def load_space(path: Path, algo: str | None = None) -> SearchSpace:
     build_config({"algo": algo, **fixed}, source=f"{src}: fixed")
     _probe_grid_points(src, algo, {**fixed, **selected}, [d for d in dims if d.distribution == "grid"])
     return SearchSpace(algo=algo, fixed=dict(fixed), dimensions=dims, selected=dict(selected), source=src)
+
+
+def preset_section(data: dict[str, Any], algo: str | None, src: str) -> dict[str, Any]:
+    """An env preset (engine/presets.py) as the space file of one algorithm: its env and
+    fixed fields, then the algorithm's own fixed, selected and space."""
+    if algo is None:
+        raise ConfigError(f"{src}: an env preset holds a section per algorithm: pass --algo")
+    if algo not in ALGOS:
+        raise ConfigError(f"{src}: algo must be {' or '.join(ALGOS)} (got {algo!r})")
+    part = section(data, algo, src)
+    if not part.get("space"):
+        raise ConfigError(f"{src}: no '{algo}' search space in this preset: pass --space FILE")
+    fixed = {"env": data["env"], **section(data, "fixed", src), **section(part, "fixed", src)}
+    return {"algo": algo, "fixed": fixed, "selected": section(part, "selected", src), "space": part["space"],
+            **({"search": part["search"]} if "search" in part else {})}
 
 
 def _is_float_field(name: str) -> bool:
@@ -156,7 +176,7 @@ def check_space_resources(space: SearchSpace, overrides: dict[str, Any], at_once
     largest trial (`at_once` side by side) and, with --confirm N, the winner retrained on N
     fresh seeds fit this machine (check_resources; at_once None: trials run elsewhere, on a
     cluster, and only the envs and seeds are checked); the confirm seeds must be valid."""
-    from pgservice.engine.envs import describe_env
+    from pgservice.engine.trainer import check_env
 
     cfg = largest_config(space, overrides)
     envs = next((list(d.values) for d in space.dimensions if d.name == "env"), [cfg.env])
@@ -165,7 +185,7 @@ def check_space_resources(space: SearchSpace, overrides: dict[str, Any], at_once
         again = {**overrides, "repetitions": confirm, "seed": overrides.get("seed", 0) + overrides.get("repetitions", 1)}
         confirm_cfg = largest_config(space, again, source="--confirm")
     for env_id in envs:
-        info = describe_env(env_id)
+        info = check_env(cfg.model_copy(update={"env": env_id}))
         if at_once is None:
             continue
         check_resources(cfg.model_copy(update={"env": env_id}), info, source="trial", at_once=at_once)

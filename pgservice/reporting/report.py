@@ -18,7 +18,8 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pgservice.reporting.figures import figures, group_label
+from pgservice.engine.config import REPORT_ENV
+from pgservice.reporting.figures import figures, group_label, study_protocol
 from pgservice.reporting.numbers import PAPER_ABLATION, PAPER_SWEEP, claims, compare, finite_or_none, group_numbers
 from pgservice.strict_json import json_safe
 from pgservice.tracking.schema import Kind, Metric
@@ -32,34 +33,42 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
     files = figures(study, out_dir)
     numbers = {g.name: group_numbers(g) for g in study.groups}
     parent_id = study.parent["run_id"]
+    env = study_protocol(study)[0]
+    on_report_env = env == REPORT_ENV  # the report has numbers for CartPole-v1 only
     header = [f"# pgservice report: {study.kind} `{experiment}`", "",
               f"Source: MLflow run `{parent_id}` at `{tracking_uri}`; {len(study.groups)} "
               f"{'variants' if study.kind == Kind.ABLATION else 'sets'}, "
               f"{sum(n['repetitions'] for n in numbers.values())} repetitions.", ""]
     if study.kind == Kind.ABLATION:
         data = {"experiment": experiment, "run_id": parent_id, "variants": {}, "claims": []}
-        lines = header + ["## Ablation (report §3)", "",
-                          "| variant | validated | mean validation R | paper R | Δ R | episodes to criterion mean / median / max "
-                          "| paper episodes | attempts (mean) | wall s |", "|---|---|---|---|---|---|---|---|---|"]
+        paper_cols = ["paper R", "Δ R"] if on_report_env else []
+        cols = ["variant", "validated", "mean validation R", *paper_cols, "episodes to criterion mean / median / max",
+                *(["paper episodes"] if on_report_env else []), "attempts (mean)", "wall s"]
+        lines = header + [f"## Ablation (report §3) on {env}", "", "| " + " | ".join(cols) + " |",
+                          "|" + "---|" * len(cols)]
         for name, num in numbers.items():
-            paper = PAPER_ABLATION.get(name)
+            paper = PAPER_ABLATION.get(name) if on_report_env else None
             cmp = compare(num, paper) if paper else None
             data["variants"][name] = {**num, "paper": paper, "comparison": cmp}
             ce = num["criterion_episodes"]
             paper_count = f" (paper {paper['validated']}/{paper['repetitions']})" if paper else ""
-            lines.append(
-                f"| {name} | {num['validated']}/{num['repetitions']}{paper_count} | {dash_or(num['mean_validation_return'])} "
-                f"| {dash_or(paper.get('mean_validation_return')) if paper else '-'} "
-                f"| {dash_or(cmp['mean_validation_return']['difference'], '+.2f') if cmp else '-'} "
-                f"| {dash_or(ce['mean'], '.0f')} / {dash_or(ce['median'], '.0f')} / {dash_or(ce['max'], '.0f')} "
-                f"| {paper['training_episodes'] if paper else '-'} | {dash_or(num['validation_attempts_mean'], '.2f')} "
-                f"| {dash_or(num['wall_seconds'], '.0f')} |")
-        data["claims"] = claims(numbers)
-        lines += ["", "## The report's claims, tested", ""] + [f"- {c['words']}" for c in data["claims"]]
+            cells = [name, f"{num['validated']}/{num['repetitions']}{paper_count}", dash_or(num["mean_validation_return"])]
+            if on_report_env:
+                cells += [dash_or(paper.get("mean_validation_return")) if paper else "-",
+                          dash_or(cmp["mean_validation_return"]["difference"], "+.2f") if cmp else "-"]
+            cells.append(f"{dash_or(ce['mean'], '.0f')} / {dash_or(ce['median'], '.0f')} / {dash_or(ce['max'], '.0f')}")
+            if on_report_env:
+                cells.append(str(paper["training_episodes"]) if paper else "-")
+            cells += [dash_or(num["validation_attempts_mean"], ".2f"), dash_or(num["wall_seconds"], ".0f")]
+            lines.append("| " + " | ".join(cells) + " |")
+        if on_report_env:  # the report's claims are about CartPole-v1
+            data["claims"] = claims(numbers)
+            lines += ["", "## The report's claims, tested", ""] + [f"- {c['words']}" for c in data["claims"]]
         json_name = "ablation.json"
     else:
         algo = str(study.parent.get("params.algo", ""))
-        data = {"experiment": experiment, "run_id": parent_id, "algo": algo, "sets": [], "paper": PAPER_SWEEP.get(algo)}
+        paper = PAPER_SWEEP.get(algo) if on_report_env else None
+        data = {"experiment": experiment, "run_id": parent_id, "algo": algo, "env": env, "sets": [], "paper": paper}
         lines = header + ["## Sweep (report §2.4, Tables 2-3)", "",
                           "| # | set | validated | mean validation R | episodes to criterion (mean) | objective |",
                           "|---|---|---|---|---|---|"]
@@ -73,7 +82,6 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
                          f"{dash_or(entry['objective'], '.2f')} |")
         full = [s for s in data["sets"] if s["validated"] == s["repetitions"] and s["repetitions"]]
         data["sets_fully_validated"] = len(full)
-        paper = PAPER_SWEEP.get(algo)
         if paper:
             lines += ["", f"Sets that validated every repetition: {len(full)} of {len(data['sets'])} here; the report: "
                       f"{paper['sets_validated_5_of_5']} of {paper['sets']} (5 of 5)."]

@@ -25,6 +25,25 @@ def non_limit_histogram(returns: np.ndarray, truncated: np.ndarray, title: str):
     return fig
 
 
+def return_histogram(returns: np.ndarray, threshold: float, title: str):
+    """A matplotlib figure of every validation return, the passing threshold marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.5))
+    ax.hist(returns, bins=min(50, max(5, returns.size // 4)), color="tab:blue", alpha=0.8)
+    ax.axvline(threshold, color="tab:red", ls="--", lw=1.2, label=f"threshold {threshold:g}")
+    ax.axvline(float(np.mean(returns)), color="black", lw=1.0, label=f"mean {np.mean(returns):.1f}")
+    ax.set_title(f"{title}: {returns.size} episodes, {(returns >= threshold).mean():.0%} at or above the threshold")
+    ax.set_xlabel("validation return")
+    ax.set_ylabel("episodes")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
 def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax: bool,
                     metrics: dict[str, float] | None = None) -> str:
     """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI.

@@ -184,7 +184,8 @@ class LogDict(Op):
 
 @dataclass
 class LogHistogram(Op):
-    """A validation's histogram of the returns of episodes that ended before the time limit."""
+    """A validation's histogram: on the report's env (threshold None) of the returns of
+    episodes that ended before the time limit, elsewhere of every return, threshold marked."""
 
     label: ClassVar[str] = "hist"
     key: str
@@ -192,13 +193,15 @@ class LogHistogram(Op):
     truncated: Any  # np.ndarray of bool
     title: str
     path: str
+    threshold: float | None = None
 
     def apply(self, store: RunStore) -> None:
         import matplotlib.pyplot as plt
 
-        from pgservice.tracking.artifacts import non_limit_histogram
+        from pgservice.tracking.artifacts import non_limit_histogram, return_histogram
 
-        fig = non_limit_histogram(self.returns, self.truncated, self.title)
+        fig = (non_limit_histogram(self.returns, self.truncated, self.title) if self.threshold is None
+               else return_histogram(self.returns, self.threshold, self.title))
         try:
             store.client.log_figure(store.runs[self.key], fig, self.path)
         finally:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from pgservice.engine.config import TrainConfig
+from pgservice.engine.config import REPORT_ENV, TrainConfig
 from pgservice.engine.results import validated_summary
 from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
 from pgservice.tracking.artifacts import mlp_tensors
@@ -182,7 +182,8 @@ class MlflowReporter:
         }
         self._emit(LogDict(key, data, Artifact.validation(event.attempt)))
         self._emit(LogHistogram(key, np.asarray(event.returns), np.asarray(event.truncated, dtype=bool),
-                                f"attempt {event.attempt}", Artifact.validation_histogram(event.attempt)))
+                                f"attempt {event.attempt}", Artifact.validation_histogram(event.attempt),
+                                None if self.config.env == REPORT_ENV else float(self.config.validation_threshold)))
         self.seconds += time.perf_counter() - started
 
     def on_finish(self, event: FinishEvent) -> None:
