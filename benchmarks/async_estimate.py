@@ -50,7 +50,7 @@ def _config(repetitions: int, budget: int = 10_000):
 def record_run(repetitions: int, budget: int) -> tuple[dict[int, list[tuple[int, int]]], int, float, float]:
     """Per repetition: [(env calls of its longest episode, its steps) per update]; calls; s."""
     trainer = trainer_module.Trainer(_config(repetitions, budget))
-    real_play, real_update = trainer_module.play, trainer._update
+    real_play, real_update = trainer_module.play, trainer.update
     seq: dict[int, list[tuple[int, int]]] = {}
     timers = {"rollout": 0.0, "update": 0.0}
     calls = [0]
@@ -58,7 +58,7 @@ def record_run(repetitions: int, budget: int) -> tuple[dict[int, list[tuple[int,
     def play_rec(*a, **k):
         t = time.perf_counter()
         out = real_play(*a, **k)
-        if k.get("sigma") is not None:
+        if k.get("record", True):  # a training rollout (validation plays without a record)
             timers["rollout"] += time.perf_counter() - t
             calls[0] += int(np.ceil((out.lengths.max() + 1) / 4) * 4)
             for j, i in enumerate(trainer.active):
@@ -71,7 +71,7 @@ def record_run(repetitions: int, budget: int) -> tuple[dict[int, list[tuple[int,
         timers["update"] += time.perf_counter() - t
         return out
 
-    trainer_module.play, trainer._update = play_rec, update_rec
+    trainer_module.play, trainer.update = play_rec, update_rec
     try:
         trainer.run()
     finally:
@@ -112,7 +112,7 @@ def _rollout_us_per_call(roll, seconds: float) -> float:
 def _update_ms(trainer, record: Rollout, seconds: float) -> float:
     started, n = time.perf_counter(), 0
     while time.perf_counter() - started < seconds:
-        trainer._update(record)
+        trainer.update(record)
         n += 1
     return (time.perf_counter() - started) / n * 1e3
 
@@ -153,7 +153,7 @@ def contention(repetitions: int, seconds: float = 6.0) -> dict[str, float]:
     def loop() -> None:
         started, n = time.perf_counter(), 0
         while not stop.is_set():
-            trainer._update(record)
+            trainer.update(record)
             n += 1
         done.append((time.perf_counter() - started) / n * 1e3)
 

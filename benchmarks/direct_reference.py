@@ -31,8 +31,15 @@ def run_direct(
     rng = np.random.default_rng(seed)
     env = gym.make(env_id)
     n_obs = env.observation_space.shape[0]
-    n_act = env.action_space.n
-    actor = nn.Sequential(nn.Linear(n_obs, 64), nn.ReLU(), nn.Linear(64, n_act), nn.Softmax(dim=-1))
+    box = isinstance(env.action_space, gym.spaces.Box)
+    if box:  # SPEC.md's Gaussian: N(mu, (sigma * half range)^2), clipped only when sent to the env
+        low, high = env.action_space.low, env.action_space.high
+        scale = torch.as_tensor((high - low) / 2.0, dtype=torch.float32)
+        n_act = env.action_space.shape[0]
+        actor = nn.Sequential(nn.Linear(n_obs, 64), nn.ReLU(), nn.Linear(64, n_act))
+    else:
+        n_act = env.action_space.n
+        actor = nn.Sequential(nn.Linear(n_obs, 64), nn.ReLU(), nn.Linear(64, n_act), nn.Softmax(dim=-1))
     opt = torch.optim.Adam(actor.parameters(), lr=lr)
     losses: list[torch.Tensor] = []
     steps = 0
@@ -43,6 +50,15 @@ def run_direct(
         log_probs: list[torch.Tensor] = []
         rewards: list[float] = []
         done = False
+        while not done and box:
+            mean = actor(torch.as_tensor(obs, dtype=torch.float32))
+            std = sigma * scale
+            action = mean.detach() + std * torch.as_tensor(rng.standard_normal(n_act), dtype=torch.float32)
+            log_probs.append(torch.distributions.Normal(mean, std).log_prob(action).sum())
+            obs, reward, terminated, truncated, _ = env.step(np.clip(action.numpy(), low, high))
+            rewards.append(float(reward))
+            done = terminated or truncated
+            steps += 1
         while not done:
             probs = actor(torch.as_tensor(obs, dtype=torch.float32))
             noisy = probs.detach().numpy() + rng.normal(0.0, sigma, n_act)
@@ -78,6 +94,7 @@ if __name__ == "__main__":
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--trajectories", type=int, default=200)
+    ap.add_argument("--env", default="CartPole-v1")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print(json.dumps(run_direct(args.trajectories)))
+    print(json.dumps(run_direct(args.trajectories, env_id=args.env)))

@@ -79,20 +79,20 @@ def _breakdown(trainer: Trainer) -> dict[str, float]:
 
     parts = {"rollout_seconds": 0.0, "update_seconds": 0.0, "env_step_seconds": 0.0, "env_calls": 0.0}
     clock = time.perf_counter
-    real_play, real_update, real_get = trainer_module.play, trainer._update, trainer.pool.get
+    real_play, real_update, real_get = trainer_module.play, trainer.update, trainer.pool.get
     training = [False]
 
     def play(*a, **k):
-        training[0] = k.get("sigma") is not None
+        training[0] = k.get("record", True)  # validation plays without a record
         t = clock()
         out = real_play(*a, **k)
         if training[0]:
             parts["rollout_seconds"] += clock() - t
         return out
 
-    def update(roll):
+    def update(*a, **k):
         t = clock()
-        out = real_update(roll)
+        out = real_update(*a, **k)
         parts["update_seconds"] += clock() - t
         return out
 
@@ -112,7 +112,7 @@ def _breakdown(trainer: Trainer) -> dict[str, float]:
             env.step, env._timed = timed_step, True
         return env
 
-    trainer_module.play, trainer._update, trainer.pool.get = play, update, get
+    trainer_module.play, trainer.update, trainer.pool.get = play, update, get
     return parts
 
 

@@ -33,6 +33,15 @@ def _flag_type(annotation: Any) -> type:
     return str
 
 
+def _tuple_item(annotation: Any) -> type | None:
+    """The item type of a tuple field (also an optional one), or None for other fields."""
+    for candidate in (annotation, *typing.get_args(annotation)):
+        if typing.get_origin(candidate) is tuple:
+            item = typing.get_args(candidate)[0] if typing.get_args(candidate) else str
+            return typing.get_args(item)[0] if typing.get_origin(item) is typing.Annotated else item
+    return None
+
+
 def flag_name(field: str) -> str:
     return "--" + field.replace("_", "-")
 
@@ -47,10 +56,12 @@ def _help(field: str, info) -> str:
     annotation = info.annotation
     if typing.get_origin(annotation) is typing.Literal:
         text += f" ({' | '.join(map(str, typing.get_args(annotation)))})"
-    if typing.get_origin(annotation) is tuple:
-        text += " (comma-separated, e.g. 64,64)"
-    if info.default is None and field in SELECTED:
-        default = "the report's selected set for the algo"
+    if _tuple_item(annotation) is not None:
+        text += f" (comma-separated, e.g. {'64,64' if _tuple_item(annotation) is int else '0.5,1'})"
+    if info.default is None and field not in SELECTED:
+        return text  # its description says where the value comes from
+    if info.default is None:
+        default = "the env's preset, else the report's selected set for the algo"
     elif isinstance(info.default, bool):
         default = "on" if info.default else "off"
     elif isinstance(info.default, tuple):
@@ -88,10 +99,12 @@ def config_values(values: dict[str, Any]) -> dict[str, Any]:
     for field, value in values.items():
         if field not in TrainConfig.model_fields or value is None:
             continue
-        if typing.get_origin(TrainConfig.model_fields[field].annotation) is tuple:
+        item = _tuple_item(TrainConfig.model_fields[field].annotation)
+        if item is not None:
+            kind = "integers" if item is int else "numbers"
             try:
-                value = tuple(int(part) for part in str(value).split(",") if part.strip())
+                value = tuple((int if item is int else float)(part) for part in str(value).split(",") if part.strip())
             except ValueError:
-                raise ConfigError(f"{flag_name(field)}: expected comma-separated integers (got {value!r})") from None
+                raise ConfigError(f"{flag_name(field)}: expected comma-separated {kind} (got {value!r})") from None
         out[field] = value
     return out

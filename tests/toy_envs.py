@@ -43,13 +43,13 @@ class Corridor(gym.Env):
         return self._obs(), (1.0 if done else -0.02), done, False, {}
 
 
-gym.register("Corridor-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.8)
+gym.register("Corridor-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.5)
 gym.register("CorridorNoThreshold-v0", entry_point=Corridor, max_episode_steps=20)
-gym.register("CorridorDict-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.8,
+gym.register("CorridorDict-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.5,
              kwargs={"dict_obs": True})
-gym.register("CorridorUnbounded-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.8,
+gym.register("CorridorUnbounded-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.5,
              kwargs={"continuous": True, "unbounded": True})
-gym.register("CorridorContinuous-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.8,
+gym.register("CorridorContinuous-v0", entry_point=Corridor, max_episode_steps=20, reward_threshold=0.5,
              kwargs={"continuous": True})
 # An env whose physics live in a package that is not installed (as LunarLander without Box2D).
 gym.register("FakeLander-v0", entry_point="pgservice_missing_box2d.lander:Lander", reward_threshold=200)

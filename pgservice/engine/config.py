@@ -55,7 +55,8 @@ class TrainConfig(BaseModel):
     algo: Algo = Field("reinforce", description="the algorithm")
     bootstrap: bool = Field(True, description="actor-critic: n-step bootstrapped targets")
     baseline: bool = Field(True, description="actor-critic: subtract V(s_t) from the target")
-    sigma: float | None = Field(None, ge=0.0, description="exploration noise std on probabilities")
+    sigma: float | None = Field(None, ge=0.0, description="exploration noise: std on probabilities (Discrete), "
+                                "in units of action_scale (Box)")
     gamma: float | None = Field(None, ge=0.0, le=1.0, description="discount factor")
     update_every: int | None = Field(None, ge=1, description="f: trajectories per update")
     depth: int | None = Field(None, ge=1, description="n: bootstrap depth (actor-critic)")

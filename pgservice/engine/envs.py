@@ -158,31 +158,35 @@ def resolve_backend(env_id: str, backend: str, native: bool) -> str:
 class EnvPoolVector:
     """EnvPool's vector env behind the interface the rollout uses (reset(seed), step).
 
-    EnvPool fixes its seeds when an env is made, so reset(seed) makes the env anew with that
-    seed (about 1.5 ms for 50 Acrobot envs): every rollout starts from its own seed, exactly
-    as Gymnasium's reset(seed=...) does, and a run resumed from a checkpoint plays the same
-    episodes. Autoreset is NEXT_STEP, as in Gymnasium.
+    EnvPool fixes its seeds when an env is made, and making one can cost more than a rollout
+    (measured, 200 envs: Acrobot 2-4 ms, LunarLander 20-70 ms, InvertedPendulum 150-240 ms),
+    so the env is made once, with the first reset's seed, and later resets continue its own
+    random stream: a run is reproducible from its seed, but a run resumed from a checkpoint
+    continues with a fresh stream (statistically the same episodes, not bit-identical ones;
+    the Gymnasium backend reseeds every rollout and resumes bit for bit). Autoreset is
+    NEXT_STEP, as in Gymnasium.
     """
 
     def __init__(self, env_id: str, num_envs: int, threads: int = 1) -> None:
         self.env_id, self.num_envs, self.threads = env_id, int(num_envs), int(threads)
-        self._env = self._make(0)
-        self.single_action_space = self._env.action_space
-        self.single_observation_space = self._env.observation_space
+        self._env = None
+        probe = self._make(0, num_envs=1)
+        self.single_action_space = probe.action_space
+        self.single_observation_space = probe.observation_space
+        probe.close()
         self._discrete = isinstance(self.single_action_space, gym.spaces.Discrete)
 
-    def _make(self, seed: int):
+    def _make(self, seed: int, num_envs: int | None = None):
         import envpool
 
         with warnings.catch_warnings():  # EnvPool's float64 Box bounds: Gymnasium warns it casts them
             warnings.simplefilter("ignore")
-            return envpool.make(self.env_id, env_type="gymnasium", num_envs=self.num_envs, seed=int(seed),
+            return envpool.make(self.env_id, env_type="gymnasium", num_envs=num_envs or self.num_envs, seed=int(seed),
                                 num_threads=self.threads)
 
     def reset(self, seed: int | None = None, options=None):
-        if seed is not None:
-            self._env.close()
-            self._env = self._make(seed)
+        if self._env is None:
+            self._env = self._make(seed or 0)
         obs, info = self._env.reset()
         return obs, info
 
@@ -192,7 +196,9 @@ class EnvPoolVector:
         return self._env.step(actions)
 
     def close(self) -> None:
-        self._env.close()
+        if self._env is not None:
+            self._env.close()
+            self._env = None
 
 
 class VectorEnvPool:

@@ -130,8 +130,7 @@ class Trainer:
         actor = self.dist.step_actor(self.actor.numpy_policy(), self.rng, (len(rows), n_eps), "explore", explore)
         roll = play(env, actor, len(rows), n_eps, self.rng, distribution=self.dist)
         self.train_steps += roll.steps
-        a_loss, c_loss = update(roll, self.rule, self.dist, self.actor, self.critic,
-                                explore if self.env_info.continuous else None)
+        a_loss, c_loss = self.update(roll)
         self.sigma *= self.config.anneal  # sigma <- eps * sigma after every update (§2.1)
         self.updates += 1
 
@@ -170,6 +169,11 @@ class Trainer:
                     learner.keep(keep)
         self.active = [rows[j] for j in keep]
         return bool(self.active)
+
+    def update(self, roll) -> tuple[np.ndarray, np.ndarray | None]:
+        """One update of the batch over a rollout of it (engine/update.py); per-row losses."""
+        std = self.exploration() if self.env_info.continuous else None
+        return update(roll, self.rule, self.dist, self.actor, self.critic, std)
 
     def _validate(self, index: int, row: int) -> Decision:
         """1000 episodes (validation_episodes) of the frozen clean policy, as one batch.

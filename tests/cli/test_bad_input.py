@@ -49,7 +49,8 @@ TRAIN = [
     (["--repetitions", "0"], "repetitions"),
     (["--validation-episodes", "0"], "validation_episodes"),
     (["--env", "NoSuchEnv-v9"], "NoSuchEnv-v9"),
-    (["--env", "Pendulum-v1"], "Box action space"),
+    (["--env", "CarRacing-v3"], "images"),
+    (["--env", "Blackjack-v1", "--criterion", "0.5", "--validation-threshold", "0.5"], "Tuple observations"),
     (["--bogus-flag"], "bogus"),
     (["--output", "/nonexistent-dir/out.json"], "output"),
     (["--output", "/proc/pgservice-out.json"], "not writable"),
@@ -72,7 +73,7 @@ TRAIN_YAML = [
     ("validation_threshold: 0\n", "validation_threshold"),
     ("gamma: 1.01\n", "gamma"),
     ("budget: 99\n", "budget"),
-    ("env: MountainCarContinuous-v0\n", "Box action space"),
+    ("env: CarRacing-v3\n", "images"),
     ("fixed: {budget: 10}\n", "budget"),
     ("space: {}\nwhatever: 1\n", "whatever"),
 ]
@@ -113,7 +114,7 @@ SPACES = [
     ("algo: reinforce\nspace: [unclosed\n", "malformed"),
     ("algo: reinforce\nfixed: {bogus: 1}\nspace: {sigma: {grid: [0.1]}}\n", "bogus"),
     ("algo: reinforce\nfixed: {env: NoSuch-v0}\nspace: {sigma: {grid: [0.1]}}\n", "NoSuch-v0"),
-    ("algo: reinforce\nfixed: {env: Pendulum-v1}\nspace: {sigma: {grid: [0.1]}}\n", "Box action space"),
+    ("algo: reinforce\nfixed: {env: CarRacing-v3}\nspace: {sigma: {grid: [0.1]}}\n", "images"),
     ("algo: reinforce\nspace: {update_every: {grid: [0, 10]}}\n", "update_every"),
 ]
 
