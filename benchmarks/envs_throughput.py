@@ -100,23 +100,29 @@ def main() -> None:
     for env_id in args.envs.split(","):
         cfg = engine_config(env_id, args.repetitions)
         n = cfg.repetitions * cfg.update_every
-        raws, engines, directs = [], [], []
+        raws, engines, directs, syncs = [], [], [], []
         backend = None
         for _ in range(args.runs):  # alternating, so drift on the VM reaches all three alike
             rate, backend = engine_rate(env_id, args.repetitions, args.updates)
             engines.append(rate)
             raws.append(raw_rate(env_id, backend, n))
+            if backend != "gymnasium":  # Gymnasium's own rate beside EnvPool's
+                syncs.append(raw_rate(env_id, "gymnasium", n))
             directs.append(direct_rate(env_id, args.direct_trajectories))
         raw, eng, direct = (statistics.median(x) for x in (raws, engines, directs))
         results[env_id] = {"backend": backend, "batch_envs": n, "raw_steps_per_s": round(raw), "engine_steps_per_s": round(eng),
                            "direct_steps_per_s": round(direct), "engine_over_raw": round(eng / raw, 3),
+                           "gymnasium_raw_steps_per_s": round(statistics.median(syncs)) if syncs else None,
                            "engine_over_direct": round(eng / direct, 2),
                            "runs": {"raw": [round(x) for x in raws], "engine": [round(x) for x in engines],
-                                    "direct": [round(x) for x in directs]}}
-    header = f"{'env':<22}{'backend':>10}{'envs':>6}{'raw/s':>12}{'engine/s':>12}{'direct/s':>10}{'eng/raw':>9}{'eng/direct':>11}"
+                                    "direct": [round(x) for x in directs], "gymnasium_raw": [round(x) for x in syncs]}}
+    header = (f"{'env':<22}{'backend':>10}{'envs':>6}{'raw/s':>12}{'gym raw/s':>11}{'engine/s':>12}{'direct/s':>10}"
+              f"{'eng/raw':>9}{'eng/direct':>11}")
     print(header)
     for env_id, r in results.items():
-        print(f"{env_id:<22}{r['backend']:>10}{r['batch_envs']:>6}{r['raw_steps_per_s']:>12,}{r['engine_steps_per_s']:>12,}"
+        sync = f"{r['gymnasium_raw_steps_per_s']:,}" if r["gymnasium_raw_steps_per_s"] else "-"
+        print(f"{env_id:<22}{r['backend']:>10}{r['batch_envs']:>6}{r['raw_steps_per_s']:>12,}{sync:>11}"
+              f"{r['engine_steps_per_s']:>12,}"
               f"{r['direct_steps_per_s']:>10,}{r['engine_over_raw']:>9.3f}{r['engine_over_direct']:>11.1f}")
     out = {"repetitions": args.repetitions, "updates": args.updates, "runs": args.runs, "envs": results,
            "machine": f"{platform.node()} {platform.machine()} 1 torch thread"}

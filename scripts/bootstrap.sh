@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # Set up (or refresh) the project's virtual environment in .venv: CPU torch first, then
-# pgservice with its test extras. Idempotent and quick when nothing changed.
+# pgservice with its test extras and the env extras (EnvPool, Box2D, MuJoCo: the tests train
+# on those envs too). Idempotent and quick when nothing changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
@@ -17,6 +18,6 @@ fi
 stamp=.venv/.pgservice-installed
 want=$(cat pyproject.toml | sha256sum | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
-  "${PIP[@]}" install -e '.[test]'
+  "${PIP[@]}" install -e '.[test,envs]'
   echo "$want" > "$stamp"
 fi

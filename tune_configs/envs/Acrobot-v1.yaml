@@ -7,7 +7,9 @@ fixed:
   hidden: [64]
   budget: 10000
 actor-critic:
-  selected: {sigma: 0.03, gamma: 0.99, update_every: 10, depth: 50, lr_actor: 0.003, lr_critic: 0.01}
+  # found by `pgservice tune --env Acrobot-v1 --algo actor-critic --search optuna --num-samples 12
+  # --repetitions 3 --budget 4000` (trial 5: 3/3 validated, mean -95.3); see benchmarks/RESULTS.md
+  selected: {sigma: 0.01, gamma: 0.98, update_every: 5, depth: 50, lr_actor: 0.0069, lr_critic: 0.0037}
   space:
     sigma: {grid: [0.01, 0.03, 0.1]}
     gamma: {grid: [0.98, 0.99, 0.995]}
