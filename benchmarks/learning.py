@@ -61,7 +61,7 @@ def main() -> None:
            "machine": f"{platform.node()} {platform.machine()} 1 torch thread"}
     print(f"{args.env} {cfg.variant}: {len(solved)}/{len(results)} validated at {cfg.validation_threshold:g} "
           f"(criterion {cfg.criterion:g}), wall {wall:.0f} s, backend {trainer.env_info.backend}")
-    for r, f in zip(results, finals):
+    for r in results:
         print(f"  seed {r.seed}: {r.status:<7} {r.reason or '':<10} episodes {r.train_episodes:>6}  criterion at "
               f"{r.criterion_episodes}  validations {[round(v, 1) for v in r.validations]}")
     print(json.dumps(out))
