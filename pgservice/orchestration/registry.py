@@ -6,6 +6,7 @@ import json
 from typing import Any
 
 from pgservice.engine.config import describe_values
+from pgservice.engine.presets import registered_id
 from pgservice.orchestration.spec import SweepSpec
 from pgservice.tracking.schema import Alias, VersionTag
 from pgservice.tracking.sweep_runs import SweepRuns
@@ -21,7 +22,7 @@ def register_best(runs: SweepRuns, spec: SweepSpec, best: dict[str, Any]) -> dic
     if not uri:
         return None
     env = spec.overrides.get("env") or spec.space().fixed.get("env", "CartPole-v1")
-    name = f"pgservice-{env}-{spec.algo}"
+    name = f"pgservice-{registered_id(env)}-{spec.algo}"
     tags = {VersionTag.SWEEP: spec.name, VersionTag.SWEEP_RUN_ID: spec.sweep_run_id,
             VersionTag.TRIAL_ID: str(best["trial_id"]), VersionTag.TRIAL_RUN_ID: str(best["mlflow_run_id"]),
             VersionTag.REPETITION_RUN_ID: rep["mlflow_run_id"], VersionTag.SET: json.dumps(best["params"])}

@@ -84,6 +84,13 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     return info.model_uri
 
 
+def has_softmax(module) -> bool:
+    """Whether an exported MLP ends in a softmax (a Discrete actor's probabilities)."""
+    import torch
+
+    return isinstance(list(module)[-1], torch.nn.Softmax)
+
+
 def mlp_tensors(module) -> list:
     """An exported MLP's weights as [W (in, out), b (1, out)] pairs, as BatchedMLP holds them."""
     import torch

@@ -24,7 +24,7 @@ import numpy as np
 from pgservice.engine.config import REPORT_ENV, TrainConfig
 from pgservice.engine.results import validated_summary
 from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
-from pgservice.tracking.artifacts import mlp_tensors
+from pgservice.tracking.artifacts import has_softmax, mlp_tensors
 from pgservice.tracking.ops import (
     METRIC_BATCH,
     AdoptRun,
@@ -215,7 +215,8 @@ class MlflowReporter:
             # The logged models' own metrics: how the repetition ended.
             own = {m[0]: m[1] for m in metrics if m[0] != Metric.WALL_SECONDS}
             if Tag.model_uri("actor") not in held:
-                self._emit(LogModel(key, "actor", mlp_tensors(event.actor), True, own))
+                # probabilities for Discrete actions, the raw (unclipped) mean for Box actions
+                self._emit(LogModel(key, "actor", mlp_tensors(event.actor), has_softmax(event.actor), own))
             if event.critic is not None and Tag.model_uri("critic") not in held:
                 self._emit(LogModel(key, "critic", mlp_tensors(event.critic), False, own))
         self._emit(EndRun(key, "FINISHED"))

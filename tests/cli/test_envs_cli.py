@@ -122,3 +122,26 @@ def test_envpool_not_installed_is_one_line_exit_2(tmp_path):
                     "5", "--no-progress", "--no-log-models", "--output", "out.json"], tmp_path,
                    env={"PYTHONPATH": str(shadow)})
     assert proc.returncode == 0, proc.stderr[-2000:]
+
+
+def test_box_actor_is_logged_as_unclipped_mean_actions(tmp_path):
+    """A continuous env's logged actor maps raw observations [N, 3] to mean actions [N, 1]
+    (no softmax, not clipped), with a dynamic batch, loaded outside pgservice."""
+    import mlflow
+    import numpy as np
+    import torch
+
+    proc = run_cli(["train", "--env", "Pendulum-v1", "--algo", "actor-critic", "--repetitions", "1", "--budget", "100",
+                    "--validation-episodes", "5", "--output", "out.json", "--no-progress"], tmp_path)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    run_id = json.loads((tmp_path / "out.json").read_text())["repetitions"][0]["mlflow_run_id"]
+    client = _client(tmp_path)
+    mlflow.set_tracking_uri(f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}")
+    actor = mlflow.pytorch.load_model(client.get_run(run_id).data.tags["model_uri.actor"])
+    for n in (1, 7, 64):
+        obs = torch.as_tensor(np.random.default_rng(n).uniform(-8, 8, (n, 3)), dtype=torch.float32)
+        out = actor(obs)
+        assert out.shape == (n, 1)
+    # far outside the training data the MLP is linear in its input: a raw mean, never clipped to [-2, 2]
+    far = torch.as_tensor(np.random.default_rng(0).choice([-1e3, 1e3], (16, 3)), dtype=torch.float32)
+    assert actor(far).abs().max() > 2.0
