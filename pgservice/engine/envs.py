@@ -41,6 +41,7 @@ class EnvInfo:
     action_start: int = 0  # Discrete(n, start)
     reward_threshold: float | None = None
     backend: str = "gymnasium"  # the resolved backend: gymnasium or envpool
+    physics: str | None = None  # mujoco or box2d: the engine behind the env (its memory per env)
 
     @property
     def continuous(self) -> bool:
@@ -119,9 +120,11 @@ def describe_env(env_id: str, backend: str = "auto") -> EnvInfo:
                           "flat Box")
     native = spec.vector_entry_point is not None
     resolved = resolve_backend(env_id, backend, native)
+    entry = str(spec.entry_point).lower()
+    physics = next((word for word in EXTRAS if word in entry), None)
     return EnvInfo(env_id, int(obs_space.shape[0]), n, spec.max_episode_steps, native and resolved == "gymnasium",
                    kind, low, high, start, None if spec.reward_threshold is None else float(spec.reward_threshold),
-                   resolved)
+                   resolved, physics)
 
 
 def _envpool():

@@ -14,7 +14,11 @@ from pgservice.engine.config import SELECTED_SETS, ConfigError, TrainConfig, sho
 # policy balances). The interpreter, torch and the tracking writer process are not counted.
 ROLLOUT_CAP = 512  # play()'s first buffer length in steps, doubled while episodes run on
 SYNC_ENV_BYTES = 8192  # one env inside a SyncVectorEnv (measured: 4.5-5.3 KiB, Acrobot, MountainCar)
-NATIVE_ENV_BYTES = 256  # one env of a native vector env (measured: 222 B, CartPole)
+NATIVE_ENV_BYTES = 256  # one env of a native vector env (measured: 222 B, CartPole; EnvPool Acrobot 204 B)
+# One env with a physics engine, by backend (measured, RSS growth per env: SyncVectorEnv of 200,
+# EnvPool of 1000): MuJoCo InvertedPendulum 700 KB / 210 KB, Box2D LunarLander 105 KB / 95 KB.
+PHYSICS_ENV_BYTES = {("mujoco", "gymnasium"): 720_000, ("mujoco", "envpool"): 220_000,
+                     ("box2d", "gymnasium"): 110_000, ("box2d", "envpool"): 100_000}
 UPDATE_CHUNK_ROWS = 8192  # trainer.UPDATE_CHUNK_ROWS
 
 
@@ -28,7 +32,7 @@ def _steps(max_episode_steps: int | None) -> tuple[int, int]:
 
 
 def memory_estimate(config: TrainConfig, obs_dim: int, n_actions: int, max_episode_steps: int | None,
-                    native_vector_env: bool = False) -> dict[str, int]:
+                    native_vector_env: bool = False, env_bytes: int | None = None) -> dict[str, int]:
     """Bytes the trainer of `config` holds at its peak, by part: 'networks' (weights, gradients
     and Adam's two moments, each repetition's copy, and a checkpoint's clone), 'rollout'
     (R*f envs for one update: the [R, f, T, obs_dim] float32 record with actions, rewards and
@@ -54,8 +58,16 @@ def memory_estimate(config: TrainConfig, obs_dim: int, n_actions: int, max_episo
     rollout = record + n * t * per_step + chunk + n * hidden * 4 * 2
     v = config.validation_episodes
     validation = v * cap * (4 + 2) + v * t * (1 + 8 + 4) + v * (4 * (d + 1) + 8) + v * hidden * 4 * 2
-    per_env = NATIVE_ENV_BYTES if native_vector_env else SYNC_ENV_BYTES
+    per_env = env_bytes or (NATIVE_ENV_BYTES if native_vector_env else SYNC_ENV_BYTES)
     return {"networks": networks, "rollout": rollout, "validation": validation, "envs": (n + v) * per_env}
+
+
+def env_bytes_of(env: Any) -> int | None:
+    """Bytes one env of this EnvInfo holds where its physics engine sets it, else None."""
+    physics = getattr(env, "physics", None)
+    if physics:
+        return PHYSICS_ENV_BYTES.get((physics, env.backend))
+    return NATIVE_ENV_BYTES if getattr(env, "backend", "") == "envpool" else None
 
 
 def machine_memory() -> int | None:
@@ -103,7 +115,7 @@ def check_resources(config: TrainConfig, env: Any, source: str = "config", at_on
 
     def total(cfg: TrainConfig) -> int:
         parts = memory_estimate(cfg, env.obs_dim, env.n_actions, env.max_episode_steps,
-                                getattr(env, "native_vector_env", False))
+                                getattr(env, "native_vector_env", False), env_bytes_of(env))
         return (parts["networks"] + max(parts["rollout"], parts["validation"]) + parts["envs"]) * at_once
 
     need = total(config)
