@@ -57,7 +57,7 @@ def merged_config(path: Optional[Path], flags: dict[str, Any]):
     """defaults < YAML file < flags given on the command line."""
     values: dict[str, Any] = {}
     if path is not None:
-        values.update(train_values_from_file(path))
+        values.update(train_values_from_file(path, flags.get("algo")))
     values.update({k: v for k, v in flags.items() if v is not None})
     source = str(path) if path is not None else "config"
     return build_config(values, source=source)

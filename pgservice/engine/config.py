@@ -320,13 +320,23 @@ def section(data: dict[str, Any], name: str, path: Path | str) -> dict[str, Any]
 SPACE_FILE_KEYS = frozenset({"algo", "fixed", "selected", "space", "search"})
 
 
-def train_values_from_file(path: Path) -> dict[str, Any]:
-    """TrainConfig fields from a YAML file: a flat mapping of fields, or a tune_configs file.
+def train_values_from_file(path: Path, algo: str | None = None) -> dict[str, Any]:
+    """TrainConfig fields from a YAML file: a flat mapping of fields, a tune_configs file, or
+    an env preset (tune_configs/envs/<env>.yaml).
 
     In a tune_configs file (it has `fixed`, `selected` or `space`), training uses `algo`,
-    then `fixed`, then `selected` (the report's chosen set); `space` is for sweeps.
+    then `fixed`, then `selected` (the report's chosen set); `space` is for sweeps. In a
+    preset, its `env` and `fixed`, then the section of `algo` (the --algo flag, else
+    reinforce): its `fixed` and `selected`.
     """
     data = load_yaml(path)
+    from pgservice.engine.presets import PRESET_KEYS
+
+    if "env" in data and PRESET_KEYS.issuperset(data) and PRESET_KEYS.intersection(data) - {"env", "fixed"}:
+        algo = algo or "reinforce"
+        part = section(data, algo, path)
+        return {"algo": algo, "env": data["env"], **section(data, "fixed", path), **section(part, "fixed", path),
+                **section(part, "selected", path)}
     if not SPACE_FILE_KEYS.intersection(data) - {"algo"}:
         return data
     load_yaml(path, SPACE_FILE_KEYS)  # a tune_configs file: only its own top-level fields

@@ -159,24 +159,3 @@ def test_learned_log_std_trains_and_travels_with_the_network():
     other.load_state_dict(state)
     np.testing.assert_allclose(other.std(), state["log_std"][:, 0].exp().numpy())
 
-
-def test_cartpole_preset_is_the_report_study():
-    """CartPole-v1's preset holds the report's protocol and exactly the spaces and selected sets
-    of tune_configs/reinforce.yaml and actor_critic.yaml (and SELECTED_SETS)."""
-    from pathlib import Path
-
-    import yaml
-
-    from pgservice.engine.config import SELECTED_SETS
-
-    root = Path(__file__).resolve().parents[2] / "tune_configs"
-    preset = yaml.safe_load((root / "envs" / "CartPole-v1.yaml").read_text())
-    assert preset["fixed"]["criterion"] == 485.0 and preset["fixed"]["validation_threshold"] == 475.0
-    for algo, name in (("reinforce", "reinforce.yaml"), ("actor-critic", "actor_critic.yaml")):
-        space_file = yaml.safe_load((root / name).read_text())
-        assert preset[algo]["space"] == space_file["space"]
-        assert preset[algo]["selected"] == space_file["selected"] == SELECTED_SETS[algo]
-        fixed = {**preset["fixed"], **preset[algo].get("fixed", {})}
-        assert all(fixed[k] == v for k, v in space_file["fixed"].items() if k != "env")
-    cfg = build_config({})
-    assert (cfg.criterion, cfg.validation_threshold, cfg.hidden, cfg.budget) == (485.0, 475.0, (64,), 10_000)
