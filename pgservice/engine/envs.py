@@ -193,10 +193,20 @@ class EnvPoolVector:
         obs, info = self._env.reset()
         return obs, info
 
+    partial = True  # step_some: only the envs whose episode is still running
+
     def step(self, actions: np.ndarray):
         if self._discrete:
             actions = actions.astype(np.int32, copy=False)
         return self._env.step(actions)
+
+    def step_some(self, actions: np.ndarray, ids: np.ndarray):
+        """Step only the envs `ids` (actions for them, in that order); returns obs, rewards,
+        terminations, truncations and the env ids they belong to."""
+        if self._discrete:
+            actions = actions.astype(np.int32, copy=False)
+        obs, reward, term, trunc, info = self._env.step(actions, ids.astype(np.int32, copy=False))
+        return obs, reward, term, trunc, info["env_id"]
 
     def close(self) -> None:
         if self._env is not None:

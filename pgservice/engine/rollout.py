@@ -58,6 +58,7 @@ LogitsFn = Callable[[np.ndarray], np.ndarray]
 
 
 DONE_CHECK = 4  # steps between checks that every env has finished its episode
+PARTIAL_BELOW = 0.9  # an env that can step some of its envs (EnvPool) does so below this live fraction
 
 
 class _FunctionPolicy:
@@ -124,6 +125,8 @@ def play(
     term_buf = np.empty((cap, n), dtype=bool)
     ever_done = np.zeros(n, dtype=bool)
     obs_buf[0, :, :obs_dim] = obs
+    partial = getattr(env, "partial", False)
+    live = None
     t = 0
     while True:
         if t == cap:
@@ -136,14 +139,28 @@ def play(
         x = obs_buf[slot].reshape(repetitions, per_repetition, obs_dim + 1)
         actions = act_buf[slot]
         actor(x, actions)
-        obs, reward, term, trunc, _ = env.step(actions if clip is None else clip(actions))
-        rew_buf[t] = reward
-        term_buf[t] = term
+        sent = actions if clip is None else clip(actions)
         done = done_buf[t]
-        np.logical_or(term, trunc, out=done)
+        nxt = obs_buf[t + 1 if record else 0]
+        live = np.flatnonzero(~ever_done) if partial and t % DONE_CHECK == 0 else live
+        if live is not None and live.size < PARTIAL_BELOW * n:
+            # Only the envs still in their first episode step (EnvPool); the rest are masked.
+            obs, reward, term, trunc, ids = env.step_some(sent[live], live)
+            rew_buf[t] = 0.0
+            rew_buf[t, ids] = reward
+            done[:] = True
+            term_buf[t] = True
+            term_buf[t, ids] = term
+            done[ids] = term | trunc
+            nxt[ids, :obs_dim] = obs
+        else:
+            obs, reward, term, trunc, _ = env.step(sent)
+            rew_buf[t] = reward
+            term_buf[t] = term
+            np.logical_or(term, trunc, out=done)
+            # at t+1 = L sits the final observation of an episode of length L
+            nxt[:, :obs_dim] = obs
         ever_done |= done
-        # at t+1 = L sits the final observation of an episode of length L
-        obs_buf[t + 1 if record else 0, :, :obs_dim] = obs
         t += 1
         if t % DONE_CHECK == 0 and ever_done.all():
             break
