@@ -21,7 +21,7 @@ from functools import lru_cache
 import gymnasium as gym
 import numpy as np
 
-from pgservice.engine.config import ConfigError
+from pgservice.engine.config import ConfigError, short_repr
 
 BACKENDS = ("auto", "gymnasium", "envpool")
 # Extras that provide an env's physics, by a word of its entry point.
@@ -66,7 +66,7 @@ def env_spec(env_id: str) -> gym.envs.registration.EnvSpec:
     try:
         return gym.spec(name)
     except gym.error.Error as err:
-        raise ConfigError(f"env: unknown Gymnasium id {env_id!r} ({type(err).__name__})") from None
+        raise ConfigError(f"env: unknown Gymnasium id {short_repr(env_id)} ({type(err).__name__})") from None
 
 
 def reward_threshold(env_id: str) -> float | None:

@@ -22,6 +22,7 @@ driver. A user's own values go in `--config` / `--space` files or flags.
 from __future__ import annotations
 
 import os
+import re
 from functools import lru_cache
 from pathlib import Path
 from typing import Any
@@ -45,12 +46,21 @@ def registered_id(env_id: str) -> str:
     return env_id.split(":", 1)[1] if ":" in env_id else env_id
 
 
+PRESET_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.\-/]{0,199}")  # a Gymnasium id: [namespace/]name[-vN]
+
+
 def preset_file(env_id: str) -> Path | None:
-    name = registered_id(env_id).replace("/", "-") + ".yaml"
+    """The preset of an env id, or None (also for anything that is not an id's shape)."""
+    name = registered_id(env_id)
+    if not PRESET_NAME.fullmatch(name) or ".." in name:
+        return None
     for place in configs_dirs():
-        path = place / "envs" / name
-        if path.is_file():
-            return path
+        path = place / "envs" / (name.replace("/", "-") + ".yaml")
+        try:
+            if path.is_file():
+                return path
+        except (OSError, ValueError):
+            return None
     return None
 
 

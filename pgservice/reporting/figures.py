@@ -136,7 +136,16 @@ def group_label(study: Study, g: Group) -> str:
     except (TypeError, ValueError):
         searched = list(REPORT_SEARCHED)
     keys = [k for k in searched if f"params.{k}" in p and p[f"params.{k}"] not in (None, "None")]
-    return ", ".join(f"{k}={p[f'params.{k}']}" for k in keys)
+    return ", ".join(f"{k}={_short(p[f'params.{k}'])}" for k in keys)
+
+
+def _short(value) -> str:
+    """A param for a label: a sampled float to 4 significant digits (the grids' values stay as they are)."""
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return str(value)
+    return f"{number:.4g}" if "." in str(value) or "e" in str(value).lower() else str(value)
 
 
 def file_slug(name: str) -> str:

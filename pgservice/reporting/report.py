@@ -69,7 +69,8 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
         algo = str(study.parent.get("params.algo", ""))
         paper = PAPER_SWEEP.get(algo) if on_report_env else None
         data = {"experiment": experiment, "run_id": parent_id, "algo": algo, "env": env, "sets": [], "paper": paper}
-        lines = header + ["## Sweep (report §2.4, Tables 2-3)", "",
+        title = "## Sweep (report §2.4, Tables 2-3)" if on_report_env else f"## Sweep on {env}"
+        lines = header + [title, "",
                           "| # | set | validated | mean validation R | episodes to criterion (mean) | objective |",
                           "|---|---|---|---|---|---|"]
         for i, g in enumerate(study.groups, 1):
