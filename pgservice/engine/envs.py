@@ -56,7 +56,7 @@ def _import_module(env_id: str) -> str:
     try:
         importlib.import_module(module)
     except Exception as err:  # noqa: BLE001 - a user's module can fail in any way
-        raise ConfigError(f"env: cannot import {module!r} for {env_id!r} ({type(err).__name__}: "
+        raise ConfigError(f"env: cannot import {short_repr(module)} for {short_repr(env_id)} ({type(err).__name__}: "
                           f"{' '.join(str(err).split())[:160]})") from None
     return name
 
