@@ -4,6 +4,7 @@ worker node with token auth, all on 127.0.0.1, and `pgservice tune --address` ag
 import json
 import subprocess
 import sys
+import time
 
 import gymnasium as gym
 import numpy as np
@@ -107,6 +108,9 @@ def test_tune_refuses_a_cluster_without_the_token(stack, tmp_path):
     assert MlflowClient(stack["server"].uri).get_experiment_by_name("pgservice-tune-reinforce") is None
 
 
+AGENT_WAIT = 180  # seconds a submission waits for the head's job agent to come up
+
+
 def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tmp_path):
     """README: `ray job submit` to the head works (the dashboard's jobs API, token auth on)."""
     from mlflow import MlflowClient
@@ -118,7 +122,15 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
              "--no-progress", "--no-log-models"]
     submit = [cluster.ray, "job", "submit", "--address", cluster.dashboard, "--submission-id", "pgservice-job-1", "--",
               *entry]
-    proc = subprocess.run(submit, env=cluster.env, capture_output=True, text=True, timeout=600)
+    # The head's job agent starts after the dashboard answers; until it is up Ray refuses a
+    # submission with "No available agent to submit job, please try again later" (seen on a
+    # loaded 2-core machine): try again, as it says, for up to AGENT_WAIT seconds.
+    deadline = time.monotonic() + AGENT_WAIT
+    while True:
+        proc = subprocess.run(submit, env=cluster.env, capture_output=True, text=True, timeout=600)
+        if proc.returncode == 0 or "No available agent" not in proc.stderr or time.monotonic() > deadline:
+            break
+        time.sleep(5)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     # the same submission with a wrong token, to the dashboard that just took the right one
     other = [a if a != "pgservice-job-1" else "pgservice-job-2" for a in submit]
