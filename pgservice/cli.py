@@ -122,6 +122,15 @@ def tune(
     output: Optional[Path] = typer.Option(None, help="write the sweep table JSON here"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
+    scheduler: Optional[str] = typer.Option(None, help="stop hopeless trials early: none, asha, median or hyperband "
+                                                       "(Ray Tune's) [none; --resume: the sweep's]"),
+    grace_episodes: Optional[int] = typer.Option(None, "--grace-episodes",
+                                                 help="episodes before a trial can be stopped [30% of the budget]"),
+    reduction_factor: Optional[float] = typer.Option(None, "--reduction-factor", help="asha, hyperband: [3]"),
+    min_samples: Optional[int] = typer.Option(None, "--min-samples",
+                                              help="median: other trials needed to compare against [3]"),
+    report_episodes: Optional[int] = typer.Option(None, "--report-episodes",
+                                                  help="a trial reports its progress every this many episodes [100]"),
     verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
     """Sweep hyperparameters on Ray Tune (random or Optuna), tracked as sweep -> trial -> repetition."""
@@ -132,6 +141,7 @@ def tune(
     from pgservice.engine.config import machine_cpus
     from pgservice.engine.envs import describe_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
+    from pgservice.orchestration.schedulers import check_resumed, check_scheduler, largest_budget, scheduler_fields
     from pgservice.orchestration.search import check_search
     from pgservice.orchestration.space import check_space_resources, load_space, point_to_config
     from pgservice.orchestration.spec import SweepSpec, sweep_name
@@ -143,6 +153,9 @@ def tune(
     if algo is None and resume is None:
         _fail("--algo: a new sweep needs --algo (reinforce or actor-critic); --resume NAME alone continues one")
     check_search(search)
+    check_scheduler(scheduler or "none")
+    scheduler_options = {"grace_episodes": grace_episodes, "reduction_factor": reduction_factor,
+                         "min_samples": min_samples}
     for flag, value, low in (("--num-samples", num_samples, 1), ("--repetitions", repetitions, 1),
                              ("--confirm", confirm, 0), ("--max-concurrent", max_concurrent, 1),
                              ("--max-failures", max_failures, 0), ("--tracking-retry-seconds", tracking_retry_seconds, 0),
@@ -162,6 +175,7 @@ def tune(
         spec = SweepSpec.load(storage, resume, **trial_settings)
         if algo is not None and algo != spec.algo:
             _fail(f"--algo: the sweep {resume!r} is a {spec.algo} sweep, not {algo}; leave --algo out to resume it")
+        check_resumed(spec, scheduler, report_episodes=report_episodes, **scheduler_options)
         check_reachable(spec.tracking_uri)
         check_ray_address(address)
         init_ray(address)
@@ -179,6 +193,8 @@ def tune(
         # the largest trial x the trials a local Ray runs at once (one CPU each) must fit this machine
         at_once = None if address else min(max_concurrent or machine_cpus(), num_samples)
         check_space_resources(sp, {**overrides, "repetitions": repetitions, "seed": seed}, at_once, confirm)
+        early = scheduler_fields(scheduler or "none", largest_budget(sp, cfg, overrides), report_episodes,
+                                 **scheduler_options)
         uri = resolve_tracking_uri(tracking_uri)
         check_reachable(uri)
         check_ray_address(address)
@@ -190,12 +206,13 @@ def tune(
                       num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
                       tracking_uri=uri, experiment=experiment or f"pgservice-tune-{algo}", storage=str(storage),
                       log_models=log_models, max_failures=max_failures, max_concurrent=max_concurrent,
-                      command=" ".join(sys.argv), **trial_settings)
+                      command=" ".join(sys.argv), **trial_settings, **early)
         spec = open_study(fields, sp.describe(), sp.fixed, address)
 
     console = Console()
     console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
-                  f"state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at {spec.tracking_uri}")
+                  f"scheduler {spec.scheduler}, state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at "
+                  f"{spec.tracking_uri}")
     console.print(f"if it is interrupted, continue it with: {_resume_command(spec)}")
     run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
               console=console, output=output)

@@ -7,6 +7,9 @@ A small state machine in plain Python: it decides, the trainer acts. Transitions
     any training state --budget spent--> FAILED(budget)
     VALIDATING --failed, no attempts left--> FAILED(validation)
     any state --non-finite weights or loss--> FAILED(nan)
+
+PRUNED is the end of a repetition whose set a sweep's scheduler stopped early (orchestration
+decides it, from outside the engine): neither solved nor failed.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ class State(str, enum.Enum):
     RETRAINING = "retraining"
     SOLVED = "solved"
     FAILED = "failed"
+    PRUNED = "pruned"
 
 
 class Decision(str, enum.Enum):
@@ -71,7 +75,7 @@ class Lifecycle:
 
     @property
     def done(self) -> bool:
-        return self.state in (State.SOLVED, State.FAILED)
+        return self.state in (State.SOLVED, State.FAILED, State.PRUNED)
 
     @property
     def attempts(self) -> int:

@@ -1,5 +1,6 @@
-"""A sweep's results: the objective Tune maximises, one entry per trial from Tune's result grid,
-and the line of a failed trial's error that names it.
+"""A sweep's results: the objective Tune maximises, one entry per trial from Tune's result grid
+(completed, stopped early by the scheduler, errored), and the line of a failed trial's error
+that names it.
 
 Objective (reported to Tune as `objective`, mode max, and logged on every trial run): first
 the number of repetitions that passed validation, then the mean of their final validation
@@ -15,7 +16,9 @@ import re
 from pathlib import Path
 from typing import Any
 
+from pgservice.engine.lifecycle import State
 from pgservice.engine.results import validated_summary
+from pgservice.orchestration.schedulers import PROGRESS
 from pgservice.strict_json import plain
 
 SOLVED_WEIGHT = 1e6
@@ -71,26 +74,52 @@ def _repetition_entry(r: dict[str, Any]) -> dict[str, Any]:
             "criterion_episodes": r.get("criterion_episodes"), "mlflow_run_id": r.get("mlflow_run_id")}
 
 
-def sweep_entries(result_grid, names: list[str]) -> list[dict[str, Any]]:
-    """One entry per trial, sorted by the objective (best first)."""
+def trial_state(metrics: dict[str, Any], error: Any, pruning: bool) -> str:
+    """TERMINATED (its protocol ran to the end), PRUNED (the scheduler stopped it: it ended
+    without error and without its final report), ERROR or INCOMPLETE."""
+    if error:
+        return "ERROR"
+    if metrics.get("complete"):
+        return "TERMINATED"
+    return "PRUNED" if pruning and metrics else "INCOMPLETE"
+
+
+def pruned_rows(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """A stopped trial's repetitions: those still training end `pruned`."""
+    done = (State.SOLVED.value, State.FAILED.value)
+    return [r if r["status"] in done else r | {"status": State.PRUNED.value} for r in rows]
+
+
+_ORDER = {"TERMINATED": 0, "PRUNED": 1}  # completed trials first, then the stopped ones, then the rest
+
+
+def sweep_entries(result_grid, names: list[str], pruning: bool = False) -> list[dict[str, Any]]:
+    """One entry per trial: the completed ones by objective (best first), then the stopped
+    ones (pruning: the sweep has a scheduler), then errored and incomplete ones."""
     ids = trial_ids_by_path(result_grid)
     entries = []
     for res in result_grid:
         m = res.metrics or {}
-        reps = json.loads(m["repetitions_json"]) if m.get("repetitions_json") else []
+        status = trial_state(m, res.error, pruning)
+        reps = json.loads(m["repetitions_json"]) if m.get("repetitions_json") and status in _ORDER else []
+        if status == "PRUNED":
+            reps = pruned_rows(reps)
         entries.append({
             "trial_id": m.get("trial_id") or _trial_id(res, ids),
             "params": {n: plain(res.config.get(n)) for n in names},
-            "status": "ERROR" if res.error else ("TERMINATED" if m.get("complete") else "INCOMPLETE"),
+            "status": status,
             "objective": m.get("objective"),
             "solved": m.get("solved"),
             "mean_validation_return": m.get("mean_validation_return"),
+            "episodes_trained": m.get("episodes_trained"),
+            "pruned_at_episode": m.get("episodes_trained") if status == "PRUNED" else None,
+            "progress": m.get(PROGRESS),
             "repetitions": [_repetition_entry(r) for r in reps],
             "mlflow_run_id": m.get("mlflow_run_id"),
             "node_id": m.get("pgservice_node_id"),
             "error": error_line(res.error) if res.error else None,
         })
-    entries.sort(key=lambda e: -(e["objective"] if e["objective"] is not None else -1e18))
+    entries.sort(key=lambda e: (_ORDER.get(e["status"], 2), -(e["objective"] if e["objective"] is not None else -1e18)))
     return entries
 
 
@@ -101,5 +130,6 @@ def results_csv(entries: list[dict[str, Any]]) -> str:
     rows = [{"rank": rank, "trial_id": e["trial_id"], **e["params"], "status": e["status"],
              "solved": e["solved"], "repetitions": len(e["repetitions"]),
              "mean_validation_return": e["mean_validation_return"], "objective": e["objective"],
-             "mlflow_run_id": e["mlflow_run_id"]} for rank, e in enumerate(entries, 1)]
+             "episodes_trained": e.get("episodes_trained"), "mlflow_run_id": e["mlflow_run_id"]}
+            for rank, e in enumerate(entries, 1)]
     return pd.DataFrame(rows).to_csv(index=False)

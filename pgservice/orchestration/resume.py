@@ -32,7 +32,7 @@ def drop_superseded(runs: SweepRuns, names: list[str], trial_ids: set[str], entr
     """
     below = runs.runs()
     trained = [tuple(comparable_param(e["params"].get(n)) for n in names) for e in entries
-               if e["status"] == "TERMINATED"]
+               if e["status"] in ("TERMINATED", "PRUNED")]
     unknown = {r.trial_id: tuple(comparable_param(r.params.get(n)) for n in names) for r in below
                if r.kind == Kind.TRIAL and r.trial_id not in trial_ids | {None}}
     stale = {t for t, point in unknown.items() if point in trained}  # its set was trained again

@@ -31,7 +31,8 @@ def variant_grid(variants: list[str]) -> dict[str, Any]:
     return {"variant": tune.grid_search(list(variants))}
 
 
-def search_algorithm(search: str, seed: int, max_concurrent: int):
+def search_algorithm(search: str, seed: int, max_concurrent: int, metric: str | None = None):
+    """metric: the searcher's own (mode max), when Tune's config leaves it to the scheduler's."""
     from ray.tune.search import BasicVariantGenerator, ConcurrencyLimiter
 
     check_search(search)
@@ -41,4 +42,5 @@ def search_algorithm(search: str, seed: int, max_concurrent: int):
     from ray.tune.search.optuna import OptunaSearch
 
     sampler = optuna.samplers.TPESampler(seed=seed)
-    return ConcurrencyLimiter(OptunaSearch(sampler=sampler), max_concurrent=max_concurrent)
+    own = {"metric": metric, "mode": "max"} if metric else {}
+    return ConcurrencyLimiter(OptunaSearch(sampler=sampler, **own), max_concurrent=max_concurrent)

@@ -57,6 +57,14 @@ class SweepSpec:
     command: str = ""
     fault: str | None = None  # PGSERVICE_FAULT for the reliability tests (orchestration/fault_injection.py)
     study: str = Kind.SWEEP  # or Kind.ABLATION: space_file is an ablation plan, one trial per variant
+    # Early stopping (orchestration/schedulers.py): Tune's scheduler and its options, the
+    # intermediate results' cadence, and the largest budget of a trial (the schedulers' max_t).
+    scheduler: str = "none"
+    report_episodes: int = 100
+    max_budget: int = 0
+    grace_episodes: int | None = None
+    reduction_factor: float | None = None
+    min_samples: int | None = None
 
     @property
     def is_ablation(self) -> bool:

@@ -3,7 +3,8 @@
 `open_study` joins (or starts) Ray and creates the study's parent run; `run_sweep` builds the
 Tuner (or restores it for `--resume`), runs the trials (orchestration/trial.py) with a live
 view, then makes the study consistent in MLflow: no run left RUNNING, errored trials FAILED,
-superseded trials of a resumed sweep deleted (orchestration/resume.py), the best actor
+trials the scheduler stopped marked pruned (orchestration/schedulers.py), superseded trials
+of a resumed sweep deleted (orchestration/resume.py), the best completed trial's actor
 registered, `--confirm`, and the final table logged and printed.
 """
 
@@ -24,9 +25,10 @@ from pgservice.orchestration.ray_cluster import cluster_cpus, init_ray
 from pgservice.orchestration.registry import mark_confirmed, register_best
 from pgservice.orchestration.results import results_csv, sweep_entries, trial_ids_by_path
 from pgservice.orchestration.resume import drop_superseded
+from pgservice.orchestration.schedulers import make_scheduler
 from pgservice.orchestration.search import ray_samplers, search_algorithm, variant_grid
 from pgservice.orchestration.spec import SweepSpec
-from pgservice.orchestration.trial import run_trial
+from pgservice.orchestration.trial import STOP_SECONDS, run_trial
 from pgservice.orchestration.views import LiveTrials, sweep_results_table
 from pgservice.strict_json import json_safe
 from pgservice.tracking.schema import Kind
@@ -86,7 +88,12 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             runs.end_leftovers("KILLED" if status == "KILLED" else "FAILED")
             runs.end(status)
     wall = time.perf_counter() - started
-    entries = sweep_entries(grid, names)
+    entries = sweep_entries(grid, names, pruning=spec.scheduler != "none")
+    pruned = [e for e in entries if e["status"] == "PRUNED" and e["mlflow_run_id"]]
+    # A stopped trial writes what it logged and ends its runs itself; Tune does not wait for that.
+    runs.wait_ended([e["mlflow_run_id"] for e in pruned], timeout=STOP_SECONDS)
+    for entry in pruned:
+        runs.mark_pruned(entry["mlflow_run_id"], entry["pruned_at_episode"], entry["repetitions"])
     for entry in entries:  # an errored trial's runs are FAILED, whatever its last attempt managed
         if entry["status"] == "ERROR" and entry["trial_id"]:
             runs.end_leftovers("FAILED", trial_id=entry["trial_id"])
@@ -119,6 +126,8 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
 def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     from ray import tune
 
+    from pgservice.orchestration.mark_scheduler import SchedulerState
+
     trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
     path = str(spec.directory)
     if restore:
@@ -130,14 +139,19 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
         return tuner
     max_concurrent = spec.max_concurrent or cluster_cpus()
     param_space = variant_grid(list(spec.plan().variants)) if spec.is_ablation else ray_samplers(spec.space())
+    scheduler = make_scheduler(spec)
+    # The scheduler judges `progress`; the searcher (and the final table) the objective. Tune
+    # takes one metric in its config only when neither has its own.
+    metric = {"metric": "objective", "mode": "max"} if scheduler is None else {}
     return tune.Tuner(
         trainable,
         param_space=param_space,
         tune_config=tune.TuneConfig(
-            metric="objective",
-            mode="max",
+            **metric,
             num_samples=spec.num_samples,
-            search_alg=search_algorithm(spec.search, spec.seed, max_concurrent),
+            search_alg=search_algorithm(spec.search, spec.seed, max_concurrent,
+                                        metric=None if scheduler is None else "objective"),
+            scheduler=scheduler,
             reuse_actors=True,
         ),
         run_config=tune.RunConfig(
@@ -145,7 +159,7 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
             storage_path=spec.storage,
             failure_config=tune.FailureConfig(max_failures=spec.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
-            callbacks=[live.callback()],
+            callbacks=[live.callback(), *([] if scheduler is None else [SchedulerState()])],
             verbose=0,
         ),
     )

@@ -1,11 +1,17 @@
 """The Tune trainable: one hyperparameter set (a trial), all its repetitions in one Trainer.
 
 `run_trial` builds the set's TrainConfig from the sampled point, opens (or, restored from a
-checkpoint, adopts) its MLflow runs, runs the engine's Trainer step by step, and every
-`checkpoint_seconds` commits its MLflow writes, reports the objective to Tune and checkpoints
-(weights, optimisers, sigma, random state, lifecycles, the MLflow run ids). Runs are written
-from inside the trial to the configured tracking URI: sweep run (created by the driver) ->
-trial run -> one run per repetition, exactly as `pgservice train` logs them.
+checkpoint, adopts) its MLflow runs, runs the engine's Trainer step by step, reports its
+intermediate result (orchestration/progress.py) to Tune every `report_episodes` episodes, and
+every `checkpoint_seconds` commits its MLflow writes, reports and checkpoints (weights,
+optimisers, sigma, random state, lifecycles, the MLflow run ids). Runs are written from
+inside the trial to the configured tracking URI: sweep run (created by the driver) -> trial
+run -> one run per repetition, exactly as `pgservice train` logs them.
+
+When Tune stops the trial (its scheduler, the sweep ending, a pause), `tune.report` raises
+SystemExit(0) in the trial: what the trial logged up to there is written (nothing logged is
+lost; a restored attempt skips what MLflow holds) and its open runs end KILLED. The driver
+marks a pruned trial's runs afterwards (orchestration/sweep.py).
 """
 
 from __future__ import annotations
@@ -19,7 +25,9 @@ from pgservice.engine.config import describe_values
 from pgservice.engine.trainer import FanOutReporter, Trainer
 from pgservice.orchestration.checkpoints import CHECKPOINT_FILE, checkpoint_directory, load_trial_state
 from pgservice.orchestration.fault_injection import FaultInjector
+from pgservice.orchestration.progress import episodes_trained, progress, standing_rows
 from pgservice.orchestration.results import objective_of
+from pgservice.orchestration.schedulers import AT_MARK, GRACE_UNITS, PROGRESS
 from pgservice.orchestration.spec import SweepSpec
 from pgservice.strict_json import plain
 from pgservice.tracking.reporter import SET, MlflowReporter, now_ms
@@ -27,6 +35,9 @@ from pgservice.tracking.schema import Kind, Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
 
 _WRITERS: dict[str, TrackingWriter] = {}
+# How long a stopped trial may take to write what it holds and end its runs (see
+# _stop_waits_for_trial).
+STOP_SECONDS = 120.0
 
 
 def shared_writer(tracking_uri: str, retry_seconds: float) -> TrackingWriter:
@@ -74,20 +85,52 @@ def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
             state = load_trial_state(Path(d) / CHECKPOINT_FILE)
     trial = TrialAttempt(sweep, point, tune.get_context().get_trial_id(), ray.get_runtime_context().get_node_id(),
                          state)
+    _stop_waits_for_trial()
     try:
         trial.open()
         trial.setup_seconds = time.perf_counter() - entered
         trial.train()
     except BaseException as err:
         # Mark the trial's runs FAILED (KILLED when Tune stops the trial); a retry from the
-        # checkpoint adopts them again.
+        # checkpoint, or a paused trial resumed, adopts them again.
         stopped = isinstance(err, (StopIteration, KeyboardInterrupt)) or (
             isinstance(err, SystemExit) and err.code in (0, None))
-        trial.end_runs("KILLED" if stopped else "FAILED")
+        if stopped:
+            trial.stop()
+        else:
+            trial.end_runs("FAILED")
         raise
     finally:
         if trial.trainer is not None:
             trial.trainer.pool.close()
+
+
+def _stop_waits_for_trial() -> None:
+    """Make Tune's stop of this trial wait until the trial has written what it logged.
+
+    Tune stops a trial by making its `tune.report` raise SystemExit(0) in the trial's thread
+    (TrialAttempt.stop runs then), and joins that thread with a timeout of 0 s
+    (`FunctionTrainable.cleanup`), or of TUNE_FUNCTION_THREAD_TIMEOUT_S (2 s) before it
+    reuses the process for another trial. A process it does not reuse is ended right
+    after, and its tracking writer with it: what the trial had not committed yet would be
+    lost. So the session's `finish` waits up to STOP_SECONDS (Ray 2.61's internal session;
+    without it, the stop is as quick as Tune makes it).
+    """
+    try:
+        from ray.train._internal import session as train_session
+
+        current = train_session.get_session()
+        if current is None or getattr(current, "_pgservice_patient", False):
+            return
+        finish = current.finish
+
+        def patient_finish(timeout: float | None = None):
+            return finish(timeout=max(timeout or 0.0, STOP_SECONDS))
+
+        current.finish = patient_finish
+        current._pgservice_patient = True
+    except (ImportError, AttributeError):  # another Ray: its own stop timing
+        pass
 
 
 class TrialAttempt:
@@ -110,6 +153,7 @@ class TrialAttempt:
         self.outage_prior = float(state.get("outage_seconds", 0.0)) if state else 0.0
         self.logged_outage = 0.0
         self.setup_seconds = 0.0
+        self.finished = False  # the final report committed: the runs are ended
 
     def outage(self) -> float:
         return self.outage_prior + self.writer.outage_seconds - self.outage_base
@@ -139,14 +183,30 @@ class TrialAttempt:
         self.tracker.set_tags(SET, {Tag.NODE_ID: self.node_id})
 
     def train(self) -> None:
+        """Step the trainer; report at each episode mark, checkpoint every checkpoint_seconds
+        (and, for HyperBand, which pauses trials at multiples of the grace period, there)."""
         faults = FaultInjector(self.sweep.fault, first_attempt=self.state is None)
+        every, grace = self.sweep.report_episodes, self._pause_period()
+        mark = (episodes_trained(self.trainer) // every + 1) * every
+        pause_mark = (episodes_trained(self.trainer) // grace + 1) * grace if grace else None
         last = time.monotonic()
         while self.trainer.step():
             faults.after_step(self.trainer)
-            if time.monotonic() - last >= self.sweep.checkpoint_seconds:
-                self.report(final=False)
+            trained = episodes_trained(self.trainer)
+            at_mark = trained >= mark
+            due = time.monotonic() - last >= self.sweep.checkpoint_seconds
+            if pause_mark is not None and trained >= pause_mark:
+                due, pause_mark = True, (trained // grace + 1) * grace
+            if at_mark or due:
+                self.report(final=False, at_mark=at_mark, checkpoint=due)
+            if at_mark:
+                mark = (trained // every + 1) * every
+            if due:
                 last = time.monotonic()
         self.report(final=True)
+
+    def _pause_period(self) -> int | None:
+        return self.sweep.grace_episodes if self.sweep.scheduler == "hyperband" else None
 
     def _log_outage(self, stamp: int) -> None:
         outage = self.outage()
@@ -154,13 +214,17 @@ class TrialAttempt:
             self.logged_outage = outage
             self.tracker.log_metrics(SET, [(Metric.TRACKING_OUTAGE_SECONDS, outage, stamp, self.trainer.updates)])
 
-    def report(self, final: bool) -> None:
-        """Commit MLflow's writes, then report to Tune with a checkpoint of the same moment."""
+    def report(self, final: bool, at_mark: bool = True, checkpoint: bool = True) -> None:
+        """Report the intermediate (or final) result to Tune; with a checkpoint, first commit
+        MLflow's writes, then report with a checkpoint of the same moment."""
         from ray import tune
 
         trainer, tracker, runs = self.trainer, self.tracker, self.runs
         rows = [r.as_dict() for r in trainer.ordered_results()]
         score, solved, mean_val = objective_of(rows)
+        trained = episodes_trained(trainer)
+        value = progress(trainer)
+        standing = [r | {"mlflow_run_id": runs.get(f"rep{r['index']}")} for r in standing_rows(trainer)]
         metrics = {
             "objective": score,
             "solved": solved,
@@ -172,17 +236,30 @@ class TrialAttempt:
             "complete": final,
             "trainer_seconds": trainer.elapsed,
             "setup_seconds": self.setup_seconds,
+            "episodes_trained": trained,
+            "budget": self.config.budget,
+            PROGRESS: value,
+            AT_MARK: at_mark or final,
+            "repetitions_json": json.dumps(standing),
         }
+        if self.sweep.grace_episodes:
+            metrics[GRACE_UNITS] = trained / self.sweep.grace_episodes
         if final:
-            full = [r | {"mlflow_run_id": runs.get(f"rep{r.get('index', i)}")} for i, r in enumerate(rows)]
-            metrics["repetitions_json"] = json.dumps(full)
-            # The objective itself is logged below, at step = updates, as at every report.
+            # The objective itself is logged below, at step = updates, as at every checkpoint.
             tracker.finish_set(rows, extra_metrics={Metric.WALL_SECONDS: trainer.elapsed},
                                tags={Tag.TRIAL_ID: self.trial_id})
         stamp = now_ms()
+        if at_mark or final:
+            tracker.log_metrics(SET, [(Metric.PROGRESS, value, stamp, trained)])
+        if not (checkpoint or final):
+            if self.sweep.scheduler != "none":
+                tracker.send()  # written while the scheduler judges: a stopped trial has little left to write
+            tune.report(metrics)
+            return
         tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
         self._log_outage(stamp)
         tracker.commit()  # MLflow now holds exactly what this checkpoint holds
+        self.finished = final
         if final and self.outage() > self.logged_outage:
             self._log_outage(stamp)  # the final commit itself waited
             tracker.commit()
@@ -191,6 +268,21 @@ class TrialAttempt:
                  "restores": self.restores, "outage_seconds": self.outage()}
         with checkpoint_directory(state) as d:
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
+
+    def stop(self) -> None:
+        """Tune stopped the trial: write what it logged (with the objective as it stands), end
+        its open runs KILLED. A finished trial's runs are ended already."""
+        if self.finished:
+            return
+        try:
+            if self.tracker is not None and self.trainer is not None:
+                score = objective_of([r.as_dict() for r in self.trainer.ordered_results()])[0]
+                self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, now_ms(), self.trainer.updates)])
+                self.tracker.commit(timeout=STOP_SECONDS / 2)
+        except Exception:  # noqa: BLE001 - ending the runs matters more
+            pass
+        finally:
+            self.end_runs("KILLED")
 
     def end_runs(self, status: str) -> None:
         """End the attempt's open runs with status (tried once if the writer has failed)."""

@@ -112,32 +112,44 @@ class LiveProgress(_LiveView):
         self._refresh(force=True)
 
 
+_VIEWS: list[LiveTrials] = []  # this driver's live view of its sweep
+
+
+def _current_view() -> LiveTrials | None:
+    """The live view the Tune callback draws in: looked up when called, because a resumed
+    sweep's callback is the one Tune saved with the sweep (a copy, unpickled)."""
+    return _VIEWS[0] if _VIEWS else None
+
+
 class LiveTrials(_LiveView):
-    """A live view of the sweep's trials, fed by a Tune callback (runs in the driver)."""
+    """A live view of the sweep's trials, fed by a Tune callback (runs in the driver): per
+    trial its state, set, episodes trained against the budget and its current last-100 mean
+    (the scheduler's `progress`, orchestration/progress.py), solved repetitions, mean validation."""
 
     def __init__(self, names: list[str], enabled: bool) -> None:
         super().__init__()
         self.names = names
         self.rows: dict[str, dict[str, Any]] = {}
         self.enabled = enabled
+        _VIEWS[:] = [self]
 
     def callback(self):
         from ray.tune import Callback
 
-        view = self
-
         class _Callback(Callback):
             def on_trial_start(self, iteration, trials, trial, **info):
-                view.set_trial(trial, state="RUNNING")
+                _draw(trial, "RUNNING")
 
             def on_trial_result(self, iteration, trials, trial, result, **info):
-                view.set_trial(trial, state="RUNNING", result=result)
+                # done without the final report: the scheduler stops the trial here
+                _draw(trial, "PRUNED" if result.get("done") and not result.get("complete") else "RUNNING", result)
 
             def on_trial_complete(self, iteration, trials, trial, **info):
-                view.set_trial(trial, state="TERMINATED", result=trial.last_result)
+                last = trial.last_result or {}
+                _draw(trial, "TERMINATED" if last.get("complete") or not last else "PRUNED", last)
 
             def on_trial_error(self, iteration, trials, trial, **info):
-                view.set_trial(trial, state="ERROR", result=trial.last_result)
+                _draw(trial, "ERROR", trial.last_result)
 
         return _Callback()
 
@@ -145,7 +157,8 @@ class LiveTrials(_LiveView):
         row = self.rows.setdefault(trial.trial_id, {"config": dict(trial.config)})
         row["state"] = state
         if result:
-            row.update({k: result.get(k) for k in ("solved", "mean_validation_return", "objective", "episodes")})
+            row.update({k: result.get(k) for k in ("solved", "mean_validation_return", "objective",
+                                                   "episodes_trained", "budget", "progress")})
         self.refresh()
 
     def table(self) -> Table:
@@ -154,13 +167,21 @@ class LiveTrials(_LiveView):
         for tid, r in self.rows.items():
             cfg = r["config"]
             mark = " *" if best is not None and r.get("objective") == best and best > -1e18 else ""
-            rows.append([tid + mark, r["state"], *[str(cfg.get(n)) for n in self.names], str(r.get("solved", "-")),
-                         number_or_dash(r.get("mean_validation_return")), str(r.get("episodes", "-"))])
-        return render_table("pgservice tune: trials", ["trial", "state", *self.names, "solved", "mean val", "episodes"],
-                            rows)
+            trained = "-" if r.get("episodes_trained") is None else f"{r['episodes_trained']}/{r.get('budget')}"
+            rows.append([tid + mark, r["state"], *[str(cfg.get(n)) for n in self.names], trained,
+                         number_or_dash(r.get("progress"), ".1f"), str(r.get("solved", "-")),
+                         number_or_dash(r.get("mean_validation_return"))])
+        return render_table("pgservice tune: trials", ["trial", "state", *self.names, "episodes", "last-100", "solved",
+                                                       "mean val"], rows, right=frozenset({"episodes", "last-100"}))
 
     def __enter__(self):
         return super().__enter__() if self.enabled else self
+
+
+def _draw(trial, state: str, result: dict | None = None) -> None:
+    view = _current_view()
+    if view is not None:
+        view.set_trial(trial, state, result)
 
 
 def set_results_table(config: TrainConfig, results: list[RepetitionResult], wall_seconds: float) -> Table:
@@ -174,14 +195,17 @@ def set_results_table(config: TrainConfig, results: list[RepetitionResult], wall
 
 
 def sweep_results_table(entries: list[dict[str, Any]], names: list[str]) -> Table:
-    """A sweep's final table: the sets by objective (the report's Tables 2-3)."""
+    """A sweep's final table: the sets by objective (the report's Tables 2-3), then the sets
+    the scheduler stopped (status PRUNED, at the episode shown), then errored ones."""
     errors = any(e.get("error") for e in entries)
     rows = []
     for i, e in enumerate(entries, 1):
         reps = e["repetitions"]
+        episodes = e.get("episodes_trained")
         rows.append([str(i), str(e["trial_id"]).split("_")[-1], *[str(e["params"][n]) for n in names],
                      f"{e['solved']}/{len(reps)}" if reps else "-", number_or_dash(e["mean_validation_return"]),
-                     e["status"], *([e.get("error") or ""] if errors else [])])
-    columns = ["#", "trial", *[FIELD_LETTERS.get(n, n) for n in names], "solved", "mean val", "status",
+                     "-" if episodes is None else str(episodes), e["status"], *([e.get("error") or ""] if errors else [])])
+    columns = ["#", "trial", *[FIELD_LETTERS.get(n, n) for n in names], "solved", "mean val", "episodes", "status",
                *(["error"] if errors else [])]
-    return render_table("sets by objective: validated repetitions, then mean validation return", columns, rows)
+    return render_table("sets by objective: validated repetitions, then mean validation return", columns, rows,
+                        right=frozenset({"episodes"}))

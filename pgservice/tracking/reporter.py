@@ -229,8 +229,15 @@ class MlflowReporter:
         self._emit(LogMetrics(key, list(metrics)))
 
     # -- committing and ending ---------------------------------------------------------------
-    def commit(self) -> dict[str, str]:
-        """Send everything held back and wait until it is written; the key -> run id map."""
+    def commit(self, timeout: float | None = None) -> dict[str, str]:
+        """Send everything held back and wait (at most timeout s, else the writer's own
+        limit) until it is written; the key -> run id map."""
+        self.send()
+        return self.writer.barrier(timeout)
+
+    def send(self) -> None:
+        """Send everything held back, without waiting: the writer writes it while the trainer
+        goes on (MLflow may then hold more than the last checkpoint: a restored trial skips it)."""
         for key in self.keys:
             self._flush(key)
         if self.deferred:
@@ -244,7 +251,6 @@ class MlflowReporter:
                     continue
             self.writer.send(op)
         self.queued.clear()
-        return self.writer.barrier()
 
     def finish_set(self, results: list[dict[str, Any]] | None, status: str = "FINISHED",
                    extra_metrics: dict[str, float] | None = None, tags: dict[str, str] | None = None) -> None:

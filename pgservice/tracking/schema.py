@@ -51,6 +51,7 @@ class Tag:
     SUPERSEDED = "pgservice.superseded"  # a resumed sweep trained this set again (run deleted)
     ORPHANED = "pgservice.orphaned"  # a killed driver's trial the resumed sweep does not include
     DUPLICATE_OF = "pgservice.duplicate_of"  # a second run a lost creation request left behind
+    PRUNED = "pgservice.pruned"  # the sweep's scheduler stopped this trial: the episode it stopped at
     MODEL_URI_PREFIX = "model_uri."
     ADOPTED_PREFIXES = ("pgservice.", MODEL_URI_PREFIX)  # the tags a restored trial reads back
 
@@ -101,10 +102,12 @@ class Metric:
     REPETITIONS = "repetitions"
     MEAN_VALIDATION_RETURN = "mean_validation_return"
     OBJECTIVE = "objective"
+    PROGRESS = "progress"  # the scheduler's judged quantity (orchestration/progress.py), step = episodes trained
     TRACKING_OUTAGE_SECONDS = "tracking_outage_seconds"
     # per sweep
     TRIALS = "trials"
     TRIALS_COMPLETED = "trials_completed"
+    TRIALS_PRUNED = "trials_pruned"
     BEST_OBJECTIVE = "best_objective"
     BEST_SOLVED = "best_solved"
     BEST_MEAN_VALIDATION_RETURN = "best_mean_validation_return"

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pgservice.engine.lifecycle import State
 from pgservice.strict_json import json_safe
 from pgservice.tracking.schema import Alias, Artifact, Metric, Tag
 from pgservice.tracking.store import ensure_experiment
@@ -113,6 +114,43 @@ class SweepRuns:
     def mark_orphaned(self, run_id: str) -> None:
         self.client.set_tag(run_id, Tag.ORPHANED, "a trial of a killed driver that the resumed sweep does not include")
 
+    def wait_ended(self, run_ids: list[str], timeout: float) -> list[str]:
+        """Wait (at most timeout s) until none of the runs is RUNNING; the ones still running."""
+        deadline = time.monotonic() + timeout
+        running = list(run_ids)
+        while running:
+            running = [r for r in running if self.client.get_run(r).info.status == "RUNNING"]
+            if not running or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        return running
+
+    def mark_pruned(self, trial_run_id: str, episode: int, repetitions: list[dict[str, Any]]) -> None:
+        """A trial the sweep's scheduler stopped at `episode`: tag `pgservice.pruned` with the
+        episode on its run and on its repetitions that were still training (status `pruned`,
+        their episodes and validation attempts), and end them KILLED."""
+        from mlflow.entities import Metric as MlflowMetric
+        from mlflow.entities import RunTag
+
+        ts = int(time.time() * 1000)
+
+        def end(run_id: str, metrics: dict[str, float], tags: dict[str, str]) -> None:
+            self.client.log_batch(run_id, metrics=[MlflowMetric(k, float(v), ts, 0) for k, v in metrics.items()],
+                                  tags=[RunTag(k, v) for k, v in tags.items()])
+            self.client.set_terminated(run_id, "KILLED")
+
+        for rep in repetitions:
+            if rep["status"] == State.PRUNED.value and rep.get("mlflow_run_id"):
+                end(rep["mlflow_run_id"],
+                    {Metric.TRAIN_EPISODES: rep["train_episodes"], Metric.VALIDATION_ATTEMPTS: len(rep["validations"]),
+                     Metric.SOLVED: 0},
+                    {Tag.PRUNED: str(rep["train_episodes"]), Tag.STATUS: rep["status"], Tag.REASON: ""})
+        solved = [r["validations"][-1] for r in repetitions if r["status"] == State.SOLVED.value]
+        summary = {Metric.SOLVED_COUNT: len(solved), Metric.REPETITIONS: len(repetitions)}
+        if solved:
+            summary[Metric.MEAN_VALIDATION_RETURN] = sum(solved) / len(solved)
+        end(trial_run_id, summary, {Tag.PRUNED: str(episode)})
+
     def register_model(self, model_uri: str, name: str, tags: dict[str, str], description: str) -> str:
         """Register a logged model under name with its tags, description and the alias `best`;
         tag the sweep run with name/version. The version."""
@@ -149,6 +187,7 @@ class SweepRuns:
         best = done[0] if done else {}
         self.log_metrics({
             Metric.TRIALS: len(entries), Metric.TRIALS_COMPLETED: len(done),
+            Metric.TRIALS_PRUNED: sum(e["status"] == "PRUNED" for e in entries),
             Metric.BEST_OBJECTIVE: best.get("objective"), Metric.BEST_SOLVED: best.get("solved"),
             Metric.BEST_MEAN_VALIDATION_RETURN: best.get("mean_validation_return"),
             Metric.WALL_SECONDS: summary["wall_seconds"],
@@ -161,4 +200,6 @@ def study_params(fields: dict[str, Any], described: dict[str, Any], fixed: dict[
             "num_samples": fields["num_samples"], "repetitions": fields["repetitions"],
             "space": json.dumps(described), "fixed": json.dumps(fixed),
             "overrides": json.dumps(fields["overrides"]), "space_file": fields["space_file"],
-            "python": sys.version.split()[0]}
+            "python": sys.version.split()[0], "scheduler": fields.get("scheduler", "none"),
+            **{k: fields[k] for k in ("report_episodes", "grace_episodes", "reduction_factor", "min_samples")
+               if fields.get(k) is not None}}

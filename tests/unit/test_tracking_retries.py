@@ -91,7 +91,7 @@ class _Recorder:
     def send(self, op) -> None:
         self.sent.append(op)
 
-    def barrier(self) -> dict:
+    def barrier(self, timeout: float | None = None) -> dict:
         return {}
 
 
