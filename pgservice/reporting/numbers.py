@@ -64,7 +64,9 @@ def group_numbers(g: Group) -> dict[str, Any]:
         "validation_attempts_mean": float(np.mean(attempts)) if attempts else None,
         "wall_seconds": finite_or_none(g.trial_run.get(metric_column(Metric.WALL_SECONDS))),
         "failures": {str(k): int(v)
-                     for k, v in reps[reps[status] != "solved"][tag_column(Tag.REASON)].value_counts().items()},
+                     for k, v in reps[reps[status] == "failed"][tag_column(Tag.REASON)].value_counts().items()},
+        "pruned": int((reps[status] == "pruned").sum()),
+        "pruned_at_episode": g.pruned_at,
     }
 
 

@@ -63,19 +63,32 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
         lines = header + ["## Sweep (report §2.4, Tables 2-3)", "",
                           "| # | set | validated | mean validation R | episodes to criterion (mean) | objective |",
                           "|---|---|---|---|---|---|"]
+        stopped = []
         for i, g in enumerate(study.groups, 1):
             num = numbers[g.name]
             entry = {"trial_id": g.name, "params": group_label(study, g), **num,
                      "objective": finite_or_none(g.trial_run.get(metric_column(Metric.OBJECTIVE)))}
+            if g.pruned_at is not None:
+                stopped.append(entry)
+                continue
             data["sets"].append(entry)
             lines.append(f"| {i} | {entry['params']} | {num['validated']}/{num['repetitions']} | "
                          f"{dash_or(num['mean_validation_return'])} | {dash_or(num['criterion_episodes']['mean'], '.0f')} | "
                          f"{dash_or(entry['objective'], '.2f')} |")
         full = [s for s in data["sets"] if s["validated"] == s["repetitions"] and s["repetitions"]]
         data["sets_fully_validated"] = len(full)
+        data["sets_stopped"] = stopped
+        if stopped:
+            lines += ["", "### Stopped early by the scheduler", "",
+                      f"Neither solved nor failed: the sweep's scheduler stopped these {len(stopped)} sets before "
+                      "their repetitions finished the protocol; they are not ranked above.", "",
+                      "| set | stopped at episode | validated before | repetitions stopped |", "|---|---|---|---|"]
+            lines += [f"| {e['params']} | {e['pruned_at_episode']} | {e['validated']}/{e['repetitions']} | "
+                      f"{e['pruned']} |" for e in stopped]
         paper = PAPER_SWEEP.get(algo)
         if paper:
-            lines += ["", f"Sets that validated every repetition: {len(full)} of {len(data['sets'])} here; the report: "
+            lines += ["", f"Sets that validated every repetition: {len(full)} of {len(data['sets'])} here"
+                      + (f" ({len(stopped)} more sets stopped early)" if stopped else "") + "; the report: "
                       f"{paper['sets_validated_5_of_5']} of {paper['sets']} (5 of 5)."]
         json_name = "sweep.json"
     lines += ["", "## Figures", ""]

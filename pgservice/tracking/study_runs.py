@@ -40,6 +40,7 @@ class Group:
     curves: list[np.ndarray] = field(default_factory=list)
     final_validation: list[np.ndarray] = field(default_factory=list)
     final_truncated: list[np.ndarray] = field(default_factory=list)
+    pruned_at: int | None = None  # the sweep's scheduler stopped it at this episode (tag pgservice.pruned)
 
 
 @dataclass
@@ -85,11 +86,14 @@ def load_study(tracking_uri: str, experiment: str, run_id: str | None = None) ->
         name = trial.get(tag_column(Tag.VARIANT)) if kind == Kind.ABLATION else trial.get(tag_column(Tag.TRIAL_ID))
         mine = reps[reps[tag_column(Tag.PARENT)] == trial["run_id"]].copy()
         mine["_order"] = mine[tag_column(Tag.REPETITION)].astype(int)
-        groups.append(Group(str(name), trial, mine.sort_values("_order")))
+        pruned = trial.get(tag_column(Tag.PRUNED))
+        groups.append(Group(str(name), trial, mine.sort_values("_order"),
+                            pruned_at=int(pruned) if isinstance(pruned, str) and pruned.isdigit() else None))
     if kind == Kind.ABLATION:
         groups.sort(key=lambda g: VARIANT_ORDER.index(g.name) if g.name in VARIANT_ORDER else len(VARIANT_ORDER))
-    else:
-        groups.sort(key=lambda g: -float(g.trial_run.get(metric_column(Metric.OBJECTIVE), -1e18) or -1e18))
+    else:  # completed sets by objective, then the sets the scheduler stopped
+        groups.sort(key=lambda g: (g.pruned_at is not None,
+                                   -float(g.trial_run.get(metric_column(Metric.OBJECTIVE), -1e18) or -1e18)))
     with tempfile.TemporaryDirectory() as tmp:
         for g in groups:
             for _, rep in g.reps.iterrows():
