@@ -1,13 +1,18 @@
-"""Sweep benchmarks: a full default sweep's wall time, and Ray Tune's overhead.
+"""Sweep benchmarks: a full default sweep's wall time, Ray Tune's overhead, and early stopping.
 
     python benchmarks/sweep.py sweep --algo reinforce            # 10 sets x 5 reps, full protocol
     python benchmarks/sweep.py overhead --algo reinforce --num-samples 4 --budget 3000 --repeat 3
+    python benchmarks/sweep.py scheduler --algo actor-critic --scheduler asha --repeat 3
+    python benchmarks/sweep.py scheduler --algo actor-critic --search optuna --num-samples 30 --scheduler median
 
 `sweep` runs `pgservice tune --algo ALGO` with the defaults in a scratch directory and
 reports its wall time and per-trial figures. `overhead` runs a sweep with one trial at a
 time, then the same sets one after another with `pgservice train` (one process per set, as
 a user would without Ray), and compares: Ray's cost is the difference in wall time, and per
 trial Tune's time minus the engine's own time (setup, commits, checkpoints, reports).
+`scheduler` runs the same sweep (the defaults, or --search/--num-samples) without a scheduler
+and with `--scheduler`, --repeat pairs in alternating order, and compares wall times (median
+of the pairs' ratios), best sets and objectives, and how many trials were stopped.
 Prints a table and a JSON line.
 """
 
@@ -121,16 +126,52 @@ def overhead(args) -> dict:
     }
 
 
+def _scheduler_sweep(args, scheduler: str) -> dict:
+    cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
+    cmd = ["tune", "--algo", args.algo, "--name", "sched", "--no-progress", "--output", "out.json", "--seed", str(args.seed),
+           "--search", args.search, "--num-samples", str(args.num_samples), "--scheduler", scheduler]
+    wall, _ = pgservice(cmd, cwd)
+    out = json.loads((cwd / "out.json").read_text())
+    done = [t for t in out["trials"] if t["status"] == "TERMINATED"]
+    return {"scheduler": scheduler, "wall_seconds": round(wall, 1), "trials": len(out["trials"]),
+            "stopped": sum(t["status"] == "PRUNED" for t in out["trials"]),
+            "stopped_at": sorted(t["pruned_at_episode"] for t in out["trials"] if t["status"] == "PRUNED"),
+            "best": out.get("best"), "best_solved": done[0]["solved"] if done else None,
+            "best_mean_validation_return": done[0]["mean_validation_return"] if done else None,
+            "sets_fully_validated": sum(t["solved"] == len(t["repetitions"]) for t in done), "scratch": str(cwd)}
+
+
+def scheduler(args) -> dict:
+    """The sweep without a scheduler against the same sweep with args.scheduler, --repeat pairs;
+    from the second pair on the order alternates."""
+    pairs = []
+    for rep in range(args.repeat):
+        order = ["none", args.scheduler] if rep % 2 == 0 else [args.scheduler, "none"]
+        runs = {name: _scheduler_sweep(args, name) for name in order}
+        pairs.append({"order": order, "without": runs["none"], "with": runs[args.scheduler],
+                      "ratio": round(runs[args.scheduler]["wall_seconds"] / runs["none"]["wall_seconds"], 3)})
+    ratios = sorted(p["ratio"] for p in pairs)
+    return {"benchmark": "scheduler", "algo": args.algo, "search": args.search, "num_samples": args.num_samples,
+            "scheduler": args.scheduler, "repeat": args.repeat, "wall_ratio_median": ratios[len(ratios) // 2],
+            "wall_ratios": [p["ratio"] for p in pairs],
+            "same_best_set": [p["without"]["best"]["params"] == p["with"]["best"]["params"] for p in pairs],
+            "pairs": pairs}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("mode", choices=["sweep", "overhead"])
+    ap.add_argument("mode", choices=["sweep", "overhead", "scheduler"])
     ap.add_argument("--algo", default="reinforce", choices=["reinforce", "actor-critic"])
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--num-samples", type=int, default=4)
+    ap.add_argument("--num-samples", type=int, default=None, help="[overhead: 4; scheduler: 10, the default sweep]")
+    ap.add_argument("--search", default="random", choices=["random", "optuna"])
+    ap.add_argument("--scheduler", default="asha", choices=["asha", "median", "hyperband"])
     ap.add_argument("--budget", type=int, default=3000)
     ap.add_argument("--repeat", type=int, default=1, help="overhead: sweep/train pairs, alternating order")
     args = ap.parse_args()
-    result = sweep(args) if args.mode == "sweep" else overhead(args)
+    if args.num_samples is None:
+        args.num_samples = 4 if args.mode == "overhead" else 10
+    result = {"sweep": sweep, "overhead": overhead, "scheduler": scheduler}[args.mode](args)
     for k, v in result.items():
         if k != "table":
             print(f"{k:<28} {v}")

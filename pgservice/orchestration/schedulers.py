@@ -34,6 +34,7 @@ TIME_ATTR = "episodes_trained"  # the time axis of asha and median
 GRACE_UNITS = "grace_units"  # hyperband's: episodes trained / grace episodes
 AT_MARK = "at_mark"  # a report at an episode mark (or the final one): the scheduler judges it
 DEFAULTS = {"reduction_factor": 3.0, "min_samples": 3}
+REPORT_EPISODES = 100  # the default cadence of intermediate results (at most the grace period)
 GRACE_FRACTION = 0.3  # the default grace period: this share of the budget (3000 of 10 000 episodes)
 TAKES = {"asha": ("grace_episodes", "reduction_factor"), "median": ("grace_episodes", "min_samples"),
          "hyperband": ("grace_episodes", "reduction_factor")}
@@ -53,26 +54,26 @@ def scheduler_fields(name: str, budget: int, report_episodes: int | None = None,
     budget: the largest budget a trial of the sweep can have (the schedulers' max_t)."""
     check_scheduler(name)
     given = {k: v for k, v in given.items() if v is not None}
-    report = 100 if report_episodes is None else report_episodes
-    if not report >= 1:
-        raise ConfigError(f"--report-episodes: must be at least 1 (got {report})")
+    if report_episodes is not None and not report_episodes >= 1:
+        raise ConfigError(f"--report-episodes: must be at least 1 (got {report_episodes})")
     for key in given:
         if name == "none":
             raise ConfigError(f"{FLAGS[key]}: only with --scheduler {', '.join(SCHEDULERS[1:])}")
         if key not in TAKES[name]:
             takers = [s for s, keys in TAKES.items() if key in keys]
             raise ConfigError(f"{FLAGS[key]}: --scheduler {name} takes no such option ({', '.join(takers)} do)")
-    fields: dict[str, Any] = {"scheduler": name, "report_episodes": int(report), "max_budget": int(budget)}
+    fields: dict[str, Any] = {"scheduler": name, "report_episodes": REPORT_EPISODES, "max_budget": int(budget)}
     if name == "none":
-        return fields
-    defaults = DEFAULTS | {"grace_episodes": max(report, int(budget * GRACE_FRACTION) // report * report)}
-    values = {k: given.get(k, defaults[k]) for k in TAKES[name]}
-    grace = values["grace_episodes"]
+        return fields | ({"report_episodes": int(report_episodes)} if report_episodes is not None else {})
+    values = {k: given.get(k, DEFAULTS.get(k)) for k in TAKES[name]}
+    grace = values["grace_episodes"] = given.get("grace_episodes", max(1, round(budget * GRACE_FRACTION)))
     if not 1 <= grace < budget:
         raise ConfigError(f"--grace-episodes: must be at least 1 and below the budget ({budget}) (got {grace})")
+    report = min(REPORT_EPISODES, grace) if report_episodes is None else int(report_episodes)
     if report > grace:
         raise ConfigError(f"--report-episodes: must be at most --grace-episodes ({grace}), or trials are judged "
                           f"later than the grace period (got {report})")
+    fields["report_episodes"] = report
     rf = values.get("reduction_factor")
     if rf is not None and not (math.isfinite(rf) and 1 < rf <= 100):
         raise ConfigError(f"--reduction-factor: must be above 1 and at most 100 (got {rf})")

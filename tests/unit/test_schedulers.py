@@ -20,6 +20,8 @@ def test_defaults_follow_the_budget():
     assert scheduler_fields("median", 600, 20)["grace_episodes"] == 180
     assert scheduler_fields("median", 600, 20)["min_samples"] == 3
     assert "min_samples" not in scheduler_fields("hyperband", 600, 20)
+    small = scheduler_fields("asha", 100)  # the smallest budget: the cadence follows the grace period
+    assert (small["grace_episodes"], small["report_episodes"]) == (30, 30)
 
 
 @pytest.mark.parametrize("name, report, given, needle", [
