@@ -98,6 +98,16 @@ TUNE = [
     (["--confirm", "-2"], "confirm"),
     (["--output", "/proc/pgservice-out.json"], "not writable"),
     (["--storage", "/proc/pgservice-storage"], "storage"),
+    (["--scheduler", "sha"], "--scheduler: 'sha' is not one of none, asha, median, hyperband"),
+    (["--scheduler", "asha", "--reduction-factor", "1"], "--reduction-factor: must be above 1"),
+    (["--scheduler", "hyperband", "--reduction-factor", "nan"], "--reduction-factor"),
+    (["--scheduler", "asha", "--grace-episodes", "10000"], "--grace-episodes: must be at least 1 and below the budget"),
+    (["--scheduler", "median", "--grace-episodes", "0"], "--grace-episodes"),
+    (["--scheduler", "median", "--min-samples", "0"], "--min-samples"),
+    (["--scheduler", "median", "--reduction-factor", "2"], "--reduction-factor: --scheduler median takes no such"),
+    (["--grace-episodes", "500"], "--grace-episodes: only with --scheduler"),
+    (["--report-episodes", "0"], "--report-episodes"),
+    (["--scheduler", "asha", "--grace-episodes", "50", "--report-episodes", "100"], "--report-episodes: must be at most"),
 ]
 
 SPACES = [
@@ -126,6 +136,7 @@ OTHER = [
     (["report", "--experiment", "populated", "--tracking-uri", "http://127.0.0.1:9"], "unreachable"),
     (["tune", "--num-samples", "2", "--no-progress"], "needs --algo"),
     (["tune", "--algo", "actor-critic", "--resume", "interrupted", "--no-progress"], "is a reinforce sweep"),
+    (["tune", "--resume", "interrupted", "--scheduler", "asha", "--no-progress"], "runs with --scheduler none"),
     (["ui", "--tracking-uri", "http://127.0.0.1:9"], "unreachable"),
     (["ui", "--tracking-uri", "postgresql+psycopg2://nobody@127.0.0.1:9/none"], "cannot reach the store"),
     (["ui", "--port", "0"], "--port"),
