@@ -63,10 +63,15 @@ class MarkScheduler(TrialScheduler):
         if not result.get(AT_MARK) or when is None or when <= self.seen.get(trial.trial_id, -math.inf):
             return self.CONTINUE
         self.seen[trial.trial_id] = when
-        return self.inner.on_trial_result(tune_controller, trial, result)
+        return self.inner.on_trial_result(tune_controller, trial, self._judged(result))
 
     def on_trial_complete(self, tune_controller, trial, result: dict) -> None:
-        self.inner.on_trial_complete(tune_controller, trial, result)
+        self.inner.on_trial_complete(tune_controller, trial, self._judged(result or {}))
+
+    def _judged(self, result: dict) -> dict:
+        """What the scheduler reads of a result: its time and metric (the median rule keeps
+        every result it is shown, and its state goes into each experiment snapshot)."""
+        return {k: result[k] for k in (self.time_attr, self.inner.metric) if k in result}
 
     def on_trial_remove(self, tune_controller, trial) -> None:
         self.inner.on_trial_remove(tune_controller, trial)

@@ -154,6 +154,7 @@ class TrialAttempt:
         self.logged_outage = 0.0
         self.setup_seconds = 0.0
         self.finished = False  # the final report committed: the runs are ended
+        self.objective_update = -1  # the update the objective was last logged at
 
     def outage(self) -> float:
         return self.outage_prior + self.writer.outage_seconds - self.outage_base
@@ -257,6 +258,7 @@ class TrialAttempt:
             tune.report(metrics)
             return
         tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
+        self.objective_update = trainer.updates
         self._log_outage(stamp)
         tracker.commit()  # MLflow now holds exactly what this checkpoint holds
         self.finished = final
@@ -276,8 +278,9 @@ class TrialAttempt:
             return
         try:
             if self.tracker is not None and self.trainer is not None:
-                score = objective_of([r.as_dict() for r in self.trainer.ordered_results()])[0]
-                self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, now_ms(), self.trainer.updates)])
+                if self.trainer.updates != self.objective_update:
+                    score = objective_of([r.as_dict() for r in self.trainer.ordered_results()])[0]
+                    self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, now_ms(), self.trainer.updates)])
                 self.tracker.commit(timeout=STOP_SECONDS / 2)
         except Exception:  # noqa: BLE001 - ending the runs matters more
             pass

@@ -51,6 +51,8 @@ def check_runs(client, out):
         run = client.get_run(t["mlflow_run_id"])
         progress = sorted(m.step for m in client.get_metric_history(t["mlflow_run_id"], "progress"))
         assert progress == sorted(set(progress)) and progress[-1] == t["episodes_trained"], progress
+        objective = [m.step for m in client.get_metric_history(t["mlflow_run_id"], "objective")]
+        assert len(objective) == len(set(objective)), objective
         if t["status"] == "TERMINATED":
             assert run.info.status == "FINISHED" and "pgservice.pruned" not in run.data.tags
         else:
