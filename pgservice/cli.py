@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import Any, Optional
 
 import typer
-from rich.console import Console
 
 from pgservice.config_flags import config_values, field_help, with_config_flags
 from pgservice.console import next_steps as _next_steps
@@ -42,6 +41,12 @@ try:  # typer >= 0.20 vendors click; older versions use the click package
     from typer._click import exceptions as click_exceptions
 except ImportError:  # pragma: no cover
     from click import exceptions as click_exceptions
+
+
+def _output_console():
+    from pgservice.orchestration.views import output_console
+
+    return output_console()
 
 
 @app.callback()
@@ -93,7 +98,7 @@ def train(
 
     from pgservice.orchestration.run_set import run_set
 
-    console = Console()
+    console = _output_console()
     summary = run_set(cfg, uri, experiment, env_info=env_info, progress=progress, log_models=log_models,
                       console=console, command=" ".join(sys.argv))
     if output is not None:
@@ -221,7 +226,7 @@ def tune(
                       command=" ".join(sys.argv), **trial_settings, **early)
         spec = open_study(fields, sp.describe(), sp.fixed, address)
 
-    console = Console()
+    console = _output_console()
     console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
                   f"scheduler {spec.scheduler}, state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at "
                   f"{spec.tracking_uri}")
@@ -289,7 +294,7 @@ def reproduce_ablation(
                   experiment=experiment, storage=str(storage), log_models=log_models, max_concurrent=max_concurrent,
                   command=" ".join(sys.argv), study=Kind.ABLATION)
     spec = open_study(fields, plan.variants, plan.fixed, address)
-    console = Console()
+    console = _output_console()
     console.print(f"ablation {spec.name!r}: {len(plan.variants)} variants x {reps} repetitions, "
                   f"MLflow run {spec.sweep_run_id} at {uri}")
     run_sweep(spec, address=address, resume=False, progress=progress, console=console,
@@ -321,7 +326,7 @@ def report(
     check_reachable(uri)
     out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
     result = build_report(uri, experiment, out_dir, run_id=run_id)
-    console = Console()
+    console = _output_console()
     _print_report(console, result)
     _next_steps(console, uri, result["data"]["run_id"], "study")
 

@@ -14,7 +14,7 @@ from pgservice.engine.config import TrainConfig
 from pgservice.engine.envs import EnvInfo
 from pgservice.engine.results import RepetitionResult
 from pgservice.engine.trainer import FanOutReporter, Trainer
-from pgservice.orchestration.views import LiveProgress, set_results_table
+from pgservice.orchestration.views import LiveProgress, output_console, set_results_table
 from pgservice.tracking.reporter import SET, MlflowReporter
 from pgservice.tracking.schema import Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
@@ -34,7 +34,7 @@ def run_set(
     console: Console | None = None,
     command: str = "",
 ) -> dict[str, Any]:
-    console = console or Console()
+    console = console or output_console()
     started = time.perf_counter()
     writer = TrackingWriter(tracking_uri)
     tracker = MlflowReporter.start(writer, experiment, config, tags={Tag.COMMAND: command},

@@ -29,7 +29,7 @@ from pgservice.orchestration.schedulers import make_scheduler
 from pgservice.orchestration.search import ray_samplers, search_algorithm, variant_grid
 from pgservice.orchestration.spec import SweepSpec
 from pgservice.orchestration.trial import STOP_SECONDS, run_trial
-from pgservice.orchestration.views import LiveTrials, sweep_results_table
+from pgservice.orchestration.views import LiveTrials, output_console, sweep_results_table
 from pgservice.strict_json import json_safe
 from pgservice.tracking.schema import Kind
 from pgservice.tracking.sweep_runs import SweepRuns, create_sweep_run, study_params
@@ -57,9 +57,7 @@ def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[st
 def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: int = 0, progress: bool = True,
               console=None, output: Path | None = None) -> dict[str, Any]:
     """Drive one sweep end to end; returns the summary written to --output."""
-    from rich.console import Console
-
-    console = console or Console()
+    console = console or output_console()
     names = spec.param_names()
     runs = SweepRuns(spec.tracking_uri, spec.experiment, spec.sweep_run_id)
     if not resume:

@@ -3,6 +3,7 @@ final tables, all drawn by one table renderer (rich)."""
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -13,6 +14,15 @@ from rich.table import Table
 from pgservice.engine.config import FIELD_LETTERS, TrainConfig
 from pgservice.engine.results import RepetitionResult
 from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
+
+
+def output_console() -> Console:
+    """The console commands print their results on. On a terminal, its width; piped or redirected
+    (CI logs, `| tee`, a file), wide enough that no table cell is cut short ($COLUMNS still wins)."""
+    console = Console()
+    if not console.is_terminal and not os.environ.get("COLUMNS"):
+        console = Console(width=240)
+    return console
 
 
 def render_table(title: str, columns: list[str], rows: list[list[str]], right: frozenset[str] = frozenset()) -> Table:
