@@ -5,6 +5,7 @@ from __future__ import annotations
 from typing import Any
 
 from pgservice.engine.trainer import FanOutReporter, Trainer
+from pgservice.orchestration.progress import progress
 from pgservice.orchestration.results import objective_of
 from pgservice.orchestration.space import SearchSpace, point_to_config
 from pgservice.orchestration.spec import SweepSpec
@@ -22,9 +23,9 @@ def confirm_winner(spec: SweepSpec, space: SearchSpace, best: dict[str, Any], n:
     mine = {Tag.SWEEP: spec.sweep_run_id}
     tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id, run_name=f"confirm {config.label()}",
                                    tags=mine, run_kind=Kind.CONFIRM, rep_tags=mine, log_models=spec.log_models)
-    results = Trainer(config, FanOutReporter([tracker])).run()
-    rows = [r.as_dict() for r in results]
-    score, solved, mean_val = objective_of(rows)
+    trainer = Trainer(config, FanOutReporter([tracker]))
+    rows = [r.as_dict() for r in trainer.run()]
+    score, solved, mean_val = objective_of(rows, progress(trainer))
     tracker.finish_set(rows, extra_metrics={Metric.OBJECTIVE: score})
     runs = writer.close()
     SweepRuns(spec.tracking_uri, spec.experiment, spec.sweep_run_id).log_metrics({

@@ -4,14 +4,19 @@ that names it.
 
 Objective (reported to Tune as `objective`, mode max, and logged on every trial run): first
 the number of repetitions that passed validation, then the mean of their final validation
-returns:  objective = solved * 1e6 + mean_validation_return  (a set none of whose repetitions
-validated scores solved * 1e6 - 1e5). Returns on the supported envs stay far below 1e6 in
-magnitude, so the order is lexicographic.
+returns:  objective = solved * 1e6 + mean_validation_return. A set none of whose repetitions
+validated scores -1e5 + its progress (orchestration/progress.py: the mean over repetitions of
+the last-`criterion_window` training return, capped at the criterion), so a searcher still
+tells a set that is learning from one that is not on an env where nothing validates yet
+(LunarLander early in a search). Returns on the supported envs stay far below 1e5 in
+magnitude, so the order is lexicographic: any validated repetition beats none, and among sets
+with none, better training ranks higher.
 """
 
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Any
@@ -25,10 +30,14 @@ SOLVED_WEIGHT = 1e6
 NO_VALIDATION_SCORE = -1e5
 
 
-def objective_of(rows: list[dict[str, Any]]) -> tuple[float, int, float]:
-    """(objective, solved count, mean final validation return of solved reps or nan)."""
+def objective_of(rows: list[dict[str, Any]], progress: float | None = None) -> tuple[float, int, float]:
+    """(objective, solved count, mean final validation return of solved reps or nan); `progress`
+    is the set's progress, what a set with no validated repetition scores above -1e5."""
     solved, mean_val = validated_summary(rows)
-    score = solved * SOLVED_WEIGHT + (mean_val if solved else NO_VALIDATION_SCORE)
+    if solved:
+        score = solved * SOLVED_WEIGHT + mean_val
+    else:
+        score = NO_VALIDATION_SCORE + (progress if progress is not None and math.isfinite(progress) else NO_VALIDATION_SCORE)
     return float(score), solved, mean_val
 
 

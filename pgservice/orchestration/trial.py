@@ -222,9 +222,9 @@ class TrialAttempt:
 
         trainer, tracker, runs = self.trainer, self.tracker, self.runs
         rows = [r.as_dict() for r in trainer.ordered_results()]
-        score, solved, mean_val = objective_of(rows)
-        trained = episodes_trained(trainer)
         value = progress(trainer)
+        score, solved, mean_val = objective_of(rows, value)
+        trained = episodes_trained(trainer)
         standing = [r | {"mlflow_run_id": runs.get(f"rep{r['index']}")} for r in standing_rows(trainer)]
         metrics = {
             "objective": score,
@@ -279,7 +279,7 @@ class TrialAttempt:
         try:
             if self.tracker is not None and self.trainer is not None:
                 if self.trainer.updates != self.objective_update:
-                    score = objective_of([r.as_dict() for r in self.trainer.ordered_results()])[0]
+                    score = objective_of([r.as_dict() for r in self.trainer.ordered_results()], progress(self.trainer))[0]
                     self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, now_ms(), self.trainer.updates)])
                 self.tracker.commit(timeout=STOP_SECONDS / 2)
         except Exception:  # noqa: BLE001 - ending the runs matters more

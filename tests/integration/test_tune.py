@@ -68,7 +68,8 @@ def test_output_table_sorted_by_objective(random_sweep):
         assert [r["seed"] for r in t["repetitions"]] == [5, 6]  # common seeds across sets
         solved = [r for r in t["repetitions"] if r["status"] == "solved"]
         assert t["solved"] == len(solved)
-        expected = len(solved) * 1e6 + (sum(r["validations"][-1] for r in solved) / len(solved) if solved else -1e5)
+        expected = len(solved) * 1e6 + (sum(r["validations"][-1] for r in solved) / len(solved) if solved
+                                        else -1e5 + t["progress"])  # a set with none validated: its progress
         assert t["objective"] == pytest.approx(expected)
     assert out["best"]["trial_id"] == trials[0]["trial_id"]
 

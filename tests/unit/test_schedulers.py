@@ -138,3 +138,21 @@ def test_the_state_comes_back_onto_the_restored_trials_and_decides_the_same():
     # c's best (38) against the median of a's mean (40) and b's ((45 + 30) / 2): below it. Had b's
     # repeated mark counted, b's mean would be (45 + 0 + 30) / 3 and c would go on.
     assert restored.on_trial_result(None, c2, _result(200, 38.0)) == "STOP"
+
+
+def test_the_objective_orders_validated_sets_first_then_unvalidated_ones_by_progress():
+    """Any validated repetition beats none; among sets with none, the better-training set ranks
+    higher (what Optuna needs on an env where nothing validates early in a search)."""
+    from pgservice.orchestration.results import objective_of
+
+    solved = {"status": "solved", "validations": [480.0]}
+    failed = {"status": "failed", "validations": [300.0]}
+    one_of_two, _, mean_val = objective_of([solved, failed], progress=-500.0)
+    assert one_of_two == pytest.approx(1e6 + 480.0) and mean_val == 480.0  # progress is not used
+    learning, solved_count, mean_val = objective_of([failed, failed], progress=120.0)
+    assert solved_count == 0 and mean_val != mean_val and learning == pytest.approx(-1e5 + 120.0)
+    random_policy = objective_of([failed, failed], progress=-180.0)[0]
+    no_progress = objective_of([failed], progress=float("nan"))[0]
+    worse_env = objective_of([failed], progress=-1800.0)[0]  # Pendulum's returns stay far above -1e5
+    assert one_of_two > learning > random_policy > worse_env > no_progress
+    assert objective_of([failed]) == (no_progress, 0, pytest.approx(float("nan"), nan_ok=True))
