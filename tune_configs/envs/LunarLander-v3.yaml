@@ -1,8 +1,9 @@
 # LunarLander-v3 (Box2D: pgservice[box2d]; 4 actions; episodes of at most 1000 steps).
 # Gymnasium's reward_threshold is 200; this preset validates at 100 (a soft landing most of
 # the time), which the report's scheme reaches within its budget; 200 is the stretch. The
-# criterion sits above the threshold, as CartPole's 485 above 475: at a criterion of 100 all
-# five repetitions reached it and four failed four validations at 86-94 (benchmarks/RESULTS.md).
+# criterion sits above the threshold, as CartPole's 485 above 475: with the earlier set, at a
+# criterion of 100 all five repetitions reached it and four failed four validations at 86-94
+# (benchmarks/RESULTS.md, session 6).
 env: LunarLander-v3
 fixed:
   criterion: 120.0
@@ -10,10 +11,11 @@ fixed:
   hidden: [64]
   budget: 10000
 actor-critic:
-  # trial 2 of `pgservice tune --env LunarLander-v3 --algo actor-critic --search optuna --num-samples 16
-  # --repetitions 3 --budget 3000 --validation-episodes 100` (stopped after 3 trials: none validated at
-  # that budget; this set's last-100 means were the best, 33-68)
-  selected: {sigma: 0.03, gamma: 0.995, update_every: 2, depth: 20, lr_actor: 0.00069554189100289, lr_critic: 0.0249}
+  # the best set (by the sweep's objective) of `pgservice tune --env LunarLander-v3 --algo actor-critic
+  # --search optuna --num-samples 16 --repetitions 3 --budget 3000 --validation-episodes 100 --scheduler asha`
+  # (13.5 min on 2 cores, 2026-12-15): 3/3 validated at 1150 episodes; under the full protocol
+  # (benchmarks/learning.py, budget 10 000, 1000-episode validations) 5/5 on seeds 0-4 and on 5-9.
+  selected: {sigma: 0.01, gamma: 0.98, update_every: 2, depth: 50, lr_actor: 0.0037302282778860787, lr_critic: 0.018675193870585763}
   space:
     sigma: {grid: [0.01, 0.03, 0.1]}
     gamma: {grid: [0.98, 0.99, 0.995]}
