@@ -103,7 +103,7 @@ def train(
                       console=console, command=" ".join(sys.argv))
     if output is not None:
         output.write_text(json.dumps(summary, indent=2))
-        console.print(f"summary written to {output}")
+        console.print(f"summary written to {output}", soft_wrap=True)
     _next_steps(console, uri, summary["mlflow_parent_run_id"])
 
 
@@ -229,12 +229,12 @@ def tune(
     console = _output_console()
     console.print(f"sweep {spec.name!r}: {spec.num_samples} sets x {spec.repetitions} repetitions, search {spec.search}, "
                   f"scheduler {spec.scheduler}, state in {spec.storage}/{spec.name}, MLflow run {spec.sweep_run_id} at "
-                  f"{spec.tracking_uri}")
-    console.print(f"if it is interrupted, continue it with: {_resume_command(spec)}")
+                  f"{spec.tracking_uri}", soft_wrap=True)
+    console.print(f"if it is interrupted, continue it with: {_resume_command(spec)}", soft_wrap=True)
     run_sweep(spec, address=address, resume=resume is not None, confirm=confirm, progress=progress,
               console=console, output=output)
     if output is not None:
-        console.print(f"sweep table written to {output}")
+        console.print(f"sweep table written to {output}", soft_wrap=True)
     _next_steps(console, spec.tracking_uri, spec.sweep_run_id, "sweep")
 
 
@@ -296,7 +296,7 @@ def reproduce_ablation(
     spec = open_study(fields, plan.variants, plan.fixed, address)
     console = _output_console()
     console.print(f"ablation {spec.name!r}: {len(plan.variants)} variants x {reps} repetitions, "
-                  f"MLflow run {spec.sweep_run_id} at {uri}")
+                  f"MLflow run {spec.sweep_run_id} at {uri}", soft_wrap=True)
     run_sweep(spec, address=address, resume=False, progress=progress, console=console,
               output=out_dir / "ablation_trials.json")
     from pgservice.reporting.report import build_report

@@ -74,6 +74,7 @@ def run_set(
     console.print(
         f"MLflow: experiment {experiment!r}, run {runs.get(SET)} at {tracking_uri} "
         f"(tracking cost the trainer {tracker.seconds:.2f} s, then {wait_seconds:.2f} s waiting for the writer, "
-        f"of {wall:.1f} s)"
+        f"of {wall:.1f} s)",
+        soft_wrap=True,
     )
     return summary
