@@ -1,0 +1,171 @@
+"""Where a command's wall time goes (issue 16: measure first). Three modes, each printing a
+table and one JSON line:
+
+    python benchmarks/profile_e2e.py train [--repetitions 20] [--budget 2000] [--runs 1]
+    python benchmarks/profile_e2e.py export [--models 10]
+    python benchmarks/profile_e2e.py sweep [--algo reinforce]
+
+`train`: `pgservice train --algo reinforce --repetitions R --budget B` as a user runs it (a
+fresh process in a scratch directory), with and without `--no-log-models`, beside the bare
+imports (`import pgservice.cli, mlflow, torch, gymnasium`) in a fresh process; from the run's
+own summary: the trainer's seconds, the tracking cost inside it and the wait for the writer.
+`export`: one model logged the way a repetition's end logs it (`log_torch_model`), `--models`
+times into a scratch sqlite store, under cProfile: seconds per model and the share of
+torch.export, MLflow's model saving and the store's writes. `sweep`: the default sweep with
+per-trial figures from Tune's results: the time before the first trial reports (driver and
+Ray start-up), each trial's set-up and time outside its trainer, and the engine's share of
+trial-slot time, sum(trainer_seconds) / (wall x concurrent trials).
+"""
+
+from __future__ import annotations
+
+import argparse
+import cProfile
+import json
+import os
+import pstats
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+
+def _env(cwd: Path) -> dict[str, str]:
+    return {**{k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")},
+            "PGSERVICE_HOME": str(cwd)}
+
+
+def _timed(cmd: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
+    started = time.perf_counter()
+    proc = subprocess.run(cmd, cwd=cwd, env=_env(cwd), capture_output=True, text=True)
+    wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        sys.exit(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    return wall, proc
+
+
+def train(args) -> dict:
+    rows = []
+    imports = []
+    for run in range(args.runs):
+        cwd = Path(tempfile.mkdtemp(prefix="pgservice-prof-"))
+        wall, _ = _timed([sys.executable, "-c", "import pgservice.cli, mlflow, torch, gymnasium"], cwd)
+        imports.append(wall)
+        for models in (True, False) if run % 2 == 0 else (False, True):
+            out = cwd / f"summary-{models}.json"
+            cmd = [sys.executable, "-m", "pgservice", "train", "--algo", "reinforce", "--repetitions", str(args.repetitions),
+                   "--budget", str(args.budget), "--no-progress", "--output", str(out), "--experiment", f"prof-{models}-{run}"]
+            wall, _ = _timed(cmd + ([] if models else ["--no-log-models"]), cwd)
+            s = json.loads(out.read_text())
+            rows.append({"run": run, "models": models, "wall": round(wall, 2), "summary_wall": round(s["wall_seconds"], 2),
+                         "tracking": round(s.get("tracking_seconds", float("nan")), 2),
+                         "solved": sum(r["status"] == "solved" for r in s["repetitions"])})
+    print(f"{'models':>7} {'wall s':>8} {'summary wall s':>15} {'tracking s':>11} {'solved':>7}")
+    for r in rows:
+        print(f"{str(r['models']):>7} {r['wall']:>8} {r['summary_wall']:>15} {r['tracking']:>11} {r['solved']:>7}")
+    print(f"bare imports: {', '.join(f'{w:.2f}' for w in imports)} s")
+    return {"benchmark": "profile_e2e train", "repetitions": args.repetitions, "budget": args.budget,
+            "imports_seconds": [round(w, 2) for w in imports], "runs": rows}
+
+
+def _cumulative(stats: pstats.Stats, file_end: str, name: str) -> float:
+    """Cumulative seconds of the function `name` defined in a file ending with file_end."""
+    return sum(v[3] for (file, _, fn), v in stats.stats.items() if fn == name and file.endswith(file_end))
+
+
+def export(args) -> dict:
+    import mlflow
+    import torch
+
+    from pgservice.tracking.artifacts import log_torch_model
+    from pgservice.tracking.store import ensure_experiment
+
+    cwd = Path(tempfile.mkdtemp(prefix="pgservice-prof-"))
+    (cwd / "mlruns").mkdir()
+    uri = f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}"
+    experiment_id = ensure_experiment(uri, "prof-export")
+    # CartPole's actor as the engine exports it: [W (in, out), b (1, out)] per layer
+    gen = torch.Generator().manual_seed(0)
+    tensors = [torch.randn(4, 64, generator=gen), torch.randn(1, 64, generator=gen),
+               torch.randn(64, 2, generator=gen), torch.randn(1, 2, generator=gen)]
+    runs = [mlflow.MlflowClient(uri).create_run(experiment_id).info.run_id for _ in range(args.models + 1)]
+    log_torch_model(uri, runs[0], "actor", tensors, True)  # warm: imports, first store writes
+    prof = cProfile.Profile()
+    started = time.perf_counter()
+    prof.enable()
+    for run_id in runs[1:]:
+        log_torch_model(uri, run_id, "actor", tensors, True)
+    prof.disable()
+    per_model = (time.perf_counter() - started) / max(1, len(runs) - 1)
+    stats = pstats.Stats(prof)
+    n = max(1, len(runs) - 1)
+    export_s = _cumulative(stats, "torch/export/__init__.py", "export") / n
+    save_s = _cumulative(stats, "mlflow/pytorch/__init__.py", "save_model") / n
+    validate_s = _cumulative(stats, "mlflow/models/utils.py", "_validate_serving_input") / n
+    log_model_s = _cumulative(stats, "mlflow/pytorch/__init__.py", "log_model") / n
+    parts = {
+        "torch.export (in save_model)": export_s,
+        "save_model: the rest (files, env)": save_s - export_s,
+        "input example replayed (validation)": validate_s,
+        "log_model: the rest (uploads, store)": log_model_s - save_s - validate_s,
+        "outside log_model (logged model, links)": per_model - log_model_s,
+    }
+    print(f"per model: {per_model:.3f} s (after one warm-up, {len(runs) - 1} models)")
+    for k, v in parts.items():
+        print(f"  {k:<40} {v:.3f} s  ({100 * v / per_model:.0f} %)")
+    top = sorted(stats.stats.items(), key=lambda kv: -kv[1][3])[:25]
+    print("top cumulative:")
+    for (file, line, name), (_, _, _, cum, _) in top:
+        print(f"  {cum / max(1, len(runs) - 1):7.3f} s  {Path(file).name}:{line} {name}")
+    return {"benchmark": "profile_e2e export", "models": len(runs) - 1, "torch": torch.__version__,
+            "mlflow": mlflow.__version__, "seconds_per_model": round(per_model, 4),
+            "parts_seconds_per_model": {k: round(v, 4) for k, v in parts.items()}}
+
+
+def sweep(args) -> dict:
+    cwd = Path(tempfile.mkdtemp(prefix="pgservice-prof-"))
+    cmd = [sys.executable, "-m", "pgservice", "tune", "--algo", args.algo, "--name", "prof", "--no-progress",
+           "--output", "out.json"]
+    started = time.time()
+    wall, _ = _timed(cmd, cwd)
+    trials = []
+    for d in sorted((cwd / "tune_results" / "prof").glob("run_trial_*")):
+        lines = [json.loads(ln) for ln in (d / "result.json").read_text().splitlines()]
+        if lines:
+            first, last = lines[0], lines[-1]
+            # first report's wall clock minus its time_total_s: when the trial's process began
+            trials.append({"trial": last["trial_id"], "began_s": round(first["timestamp"] - first["time_total_s"] - started, 2),
+                           "total_s": round(last["time_total_s"], 2), "trainer_s": round(last["trainer_seconds"], 2),
+                           "setup_s": round(last["setup_seconds"], 2),
+                           "outside_trainer_s": round(last["time_total_s"] - last["trainer_seconds"], 2)})
+    concurrent = min(len(trials), os.cpu_count() or 1)
+    share = sum(t["trainer_s"] for t in trials) / (wall * concurrent)
+    print(f"{'trial':<14} {'began s':>8} {'total s':>8} {'trainer s':>10} {'setup s':>8} {'outside s':>10}")
+    for t in trials:
+        print(f"{t['trial']:<14} {t['began_s']:>8} {t['total_s']:>8} {t['trainer_s']:>10} {t['setup_s']:>8} {t['outside_trainer_s']:>10}")
+    first = min((t["began_s"] for t in trials), default=float("nan"))
+    print(f"wall {wall:.1f} s; first trial began at {first:.1f} s; engine share of trial-slot time "
+          f"{100 * share:.1f} % ({concurrent} at a time)")
+    return {"benchmark": "profile_e2e sweep", "algo": args.algo, "wall_seconds": round(wall, 2),
+            "first_trial_began_s": first, "concurrent": concurrent, "engine_share": round(share, 4), "trials": trials}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("mode", choices=["train", "export", "sweep"])
+    ap.add_argument("--repetitions", type=int, default=20)
+    ap.add_argument("--budget", type=int, default=2000)
+    ap.add_argument("--runs", type=int, default=1)
+    ap.add_argument("--models", type=int, default=10)
+    ap.add_argument("--algo", default="reinforce", choices=["reinforce", "actor-critic"])
+    args = ap.parse_args()
+    result = {"train": train, "export": export, "sweep": sweep}[args.mode](args)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()
