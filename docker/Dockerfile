@@ -41,14 +41,17 @@ WORKDIR /opt/pgservice
 # rebuilds only the cheap layers below (Docker's layer cache).
 # [cluster]: Ray with its dashboard, which serves the Ray UI and `ray job submit` on the head.
 # mlflow[auth]: the basic-auth app of the compose MLflow server (Flask-WTF).
-COPY pyproject.toml ./
-RUN python -c "import tomllib; p = tomllib.load(open('pyproject.toml', 'rb'))['project']; \
-print('\n'.join(p['dependencies'] + p['optional-dependencies']['cluster']))" > /tmp/requirements.txt \
+# PGSERVICE_EXTRAS: the env extras every node gets (README: Any Gymnasium environment), by
+# default the envs' physics (box2d: LunarLander; mujoco: InvertedPendulum, HalfCheetah, ...);
+# "envs" adds EnvPool (~800 MB of asset packages), "" none.
+ARG PGSERVICE_EXTRAS=box2d,mujoco
+COPY pyproject.toml docker/requirements.py ./
+RUN python requirements.py "$PGSERVICE_EXTRAS" > /tmp/requirements.txt \
     && pip-install -r /tmp/requirements.txt "mlflow[auth]" "psycopg2-binary>=2.9" && rm /tmp/requirements.txt
 COPY README.md ./
 COPY pgservice ./pgservice
 COPY tune_configs ./tune_configs
-RUN pip-install --no-deps ".[cluster]"
+RUN pip-install --no-deps ".[cluster${PGSERVICE_EXTRAS:+,$PGSERVICE_EXTRAS}]"
 
 COPY docker/pgservice-entrypoint.sh /usr/local/bin/pgservice-entrypoint
 COPY docker/mlflow-entrypoint.sh /usr/local/bin/mlflow-entrypoint

@@ -54,6 +54,7 @@ services:
         PIP_FIND_LINKS: ${PIP_FIND_LINKS:-}
         PIP_CERT_URL: ${PIP_CERT_URL:-}
         TORCH_INDEX_URL: ${TORCH_INDEX_URL:-}
+        PGSERVICE_EXTRAS: ${PGSERVICE_EXTRAS:-box2d,mujoco}
     # MLflow's basic-auth app; the entrypoint writes its config (user store on PostgreSQL)
     # and refuses an unset or default admin password
     entrypoint: ["mlflow-entrypoint"]

@@ -272,6 +272,26 @@ def test_sweep_runs_on_several_nodes_tracked_behind_the_login(stack):
 
 
 @pytest.mark.timeout(900)
+def test_every_node_has_the_envs_physics_mujoco_and_box2d(stack):
+    """The image's default extras (box2d, mujoco): a sweep on a MuJoCo env whose trials run on
+    the Ray workers, and a LunarLander (Box2D) run in the CLI container."""
+    proc = stack.run("tune", "--env", "InvertedPendulum-v5", "--algo", "actor-critic", "--num-samples", "2",
+                     "--repetitions", "1", "--budget", "100", "--validation-episodes", "20", "--no-progress",
+                     "--no-log-models", "--name", "envs1", "--experiment", "compose-envs", "--output", "reports/envs1.json")
+    assert proc.returncode == 0, said(proc)
+    out = json.loads((stack.reports / "envs1.json").read_text())
+    assert len(out["trials"]) == 2 and all(t["status"] == "TERMINATED" for t in out["trials"]), out["trials"]
+    trials = [r for r in runs_of(stack, "compose-envs") if r.data.tags.get("pgservice.kind") == "trial"]
+    assert {t.data.params["env"] for t in trials} == {"InvertedPendulum-v5"}
+    assert {t.data.tags["pgservice.node_id"] for t in trials} <= set(stack.ray_nodes())
+    proc = stack.run("train", "--env", "LunarLander-v3", "--algo", "actor-critic", "--repetitions", "1", "--budget", "100",
+                     "--no-progress", "--no-log-models", "--experiment", "compose-envs-train")
+    assert proc.returncode == 0, said(proc)
+    runs = runs_of(stack, "compose-envs-train")  # the set's run and its repetition's
+    assert len(runs) == 2 and all(r.data.params["env"] == "LunarLander-v3" and r.info.status == "FINISHED" for r in runs)
+
+
+@pytest.mark.timeout(900)
 def test_ablation_and_report_reach_the_host_and_the_server(stack):
     proc = stack.run("reproduce-ablation", "--repetitions", "1", "--budget", "100", "--no-progress", "--name",
                      "ablation1", "--experiment", "compose-ablation")

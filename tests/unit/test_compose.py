@@ -7,6 +7,7 @@ import re
 import shutil
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -127,9 +128,11 @@ def test_dockerfile_builds_one_image_on_a_base_argument_with_cpu_torch_and_the_p
     assert "torch==${TORCH_VERSION}" in DOCKERFILE and "ARG TORCH_VERSION=2.13.0" in DOCKERFILE
     assert "COPY pgservice ./pgservice" in DOCKERFILE
     # Ray with its dashboard; MLflow's login; the dependencies cached apart from the code
-    assert "optional-dependencies']['cluster']" in DOCKERFILE and '"mlflow[auth]"' in DOCKERFILE
-    assert DOCKERFILE.index("COPY pyproject.toml ./") < DOCKERFILE.index("COPY pgservice ./pgservice")
-    assert 'pip-install --no-deps ".[cluster]"' in DOCKERFILE
+    assert 'python requirements.py "$PGSERVICE_EXTRAS"' in DOCKERFILE and '"mlflow[auth]"' in DOCKERFILE
+    assert DOCKERFILE.index("COPY pyproject.toml docker/requirements.py ./") < DOCKERFILE.index("COPY pgservice ./pgservice")
+    assert 'pip-install --no-deps ".[cluster${PGSERVICE_EXTRAS:+,$PGSERVICE_EXTRAS}]"' in DOCKERFILE
+    # every node gets the envs' physics by default (EnvPool on request)
+    assert "ARG PGSERVICE_EXTRAS=box2d,mujoco" in DOCKERFILE
     for arg in ("PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS", "PIP_CERT_URL"):
         assert f"ARG {arg}=" in DOCKERFILE  # the host's pip configuration (scripts/compose-build.sh)
     assert "USER pgservice" in DOCKERFILE
@@ -139,8 +142,30 @@ def test_dockerfile_builds_one_image_on_a_base_argument_with_cpu_torch_and_the_p
     assert build["dockerfile"] == "docker/Dockerfile" and build["network"] == "host"
     assert build["args"]["PYTHON_IMAGE"] == "${PYTHON_IMAGE:-python:3.11-slim}"
     assert set(build["args"]) >= {"PIP_INDEX_URL", "PIP_EXTRA_INDEX_URL", "PIP_FIND_LINKS", "PIP_CERT_URL"}
+    assert build["args"]["PGSERVICE_EXTRAS"] == "${PGSERVICE_EXTRAS:-box2d,mujoco}"
     for script in ("make-local-images.sh", "compose-build.sh", "ensure-docker.sh", "pip-index-proxy.py"):
         assert os.access(REPO / "scripts" / script, os.X_OK), script
+
+
+@pytest.mark.parametrize("extras, present, absent", [
+    ("box2d,mujoco", ["box2d>=2.3.10", "pygame>=2.1.3", "mujoco>=3.0", "ray[default,tune]>=2.40"], ["envpool>=1.2"]),
+    ("envs", ["box2d>=2.3.10", "mujoco>=3.0", "envpool>=1.2"], []),
+    ("", ["ray[default,tune]>=2.40"], ["box2d>=2.3.10", "mujoco>=3.0", "envpool>=1.2"]),
+])
+def test_the_image_requirements_hold_the_project_s_dependencies_and_the_extras_asked_for(extras, present, absent):
+    proc = subprocess.run([sys.executable, str(REPO / "docker" / "requirements.py"), extras], cwd=REPO,
+                          capture_output=True, text=True, check=True)
+    reqs = proc.stdout.split()
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    assert set(project["dependencies"]) <= set(reqs) and len(reqs) == len(set(reqs))
+    assert set(present) <= set(reqs) and not set(absent) & set(reqs)
+    assert not any(r.startswith("pgservice") for r in reqs)
+
+
+def test_the_image_requirements_refuse_an_unknown_extra():
+    proc = subprocess.run([sys.executable, str(REPO / "docker" / "requirements.py"), "box2d,nope"], cwd=REPO,
+                          capture_output=True, text=True)
+    assert proc.returncode == 1 and "no extra 'nope'" in proc.stderr
 
 
 def test_the_image_points_the_cli_at_the_tune_configs_it_copies():
