@@ -24,7 +24,6 @@ import cProfile
 import json
 import os
 import pstats
-import subprocess
 import sys
 import tempfile
 import time
@@ -32,20 +31,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "benchmarks"))
 
-
-def _env(cwd: Path) -> dict[str, str]:
-    return {**{k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")},
-            "PGSERVICE_HOME": str(cwd)}
-
-
-def _timed(cmd: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
-    started = time.perf_counter()
-    proc = subprocess.run(cmd, cwd=cwd, env=_env(cwd), capture_output=True, text=True)
-    wall = time.perf_counter() - started
-    if proc.returncode != 0:
-        sys.exit(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
-    return wall, proc
+from sweep import pgservice, timed, trial_times  # noqa: E402 - benchmarks/sweep.py's runners
 
 
 def train(args) -> dict:
@@ -53,13 +41,13 @@ def train(args) -> dict:
     imports = []
     for run in range(args.runs):
         cwd = Path(tempfile.mkdtemp(prefix="pgservice-prof-"))
-        wall, _ = _timed([sys.executable, "-c", "import pgservice.cli, mlflow, torch, gymnasium"], cwd)
+        wall, _ = timed([sys.executable, "-c", "import pgservice.cli, mlflow, torch, gymnasium"], cwd)
         imports.append(wall)
         for models in (True, False) if run % 2 == 0 else (False, True):
             out = cwd / f"summary-{models}.json"
-            cmd = [sys.executable, "-m", "pgservice", "train", "--algo", "reinforce", "--repetitions", str(args.repetitions),
-                   "--budget", str(args.budget), "--no-progress", "--output", str(out), "--experiment", f"prof-{models}-{run}"]
-            wall, _ = _timed(cmd + ([] if models else ["--no-log-models"]), cwd)
+            cmd = ["train", "--algo", "reinforce", "--repetitions", str(args.repetitions), "--budget", str(args.budget),
+                   "--no-progress", "--output", str(out), "--experiment", f"prof-{models}-{run}"]
+            wall, _ = pgservice(cmd + ([] if models else ["--no-log-models"]), cwd)
             s = json.loads(out.read_text())
             rows.append({"run": run, "models": models, "wall": round(wall, 2), "summary_wall": round(s["wall_seconds"], 2),
                          "tracking": round(s.get("tracking_seconds", float("nan")), 2),
@@ -128,20 +116,12 @@ def export(args) -> dict:
 
 def sweep(args) -> dict:
     cwd = Path(tempfile.mkdtemp(prefix="pgservice-prof-"))
-    cmd = [sys.executable, "-m", "pgservice", "tune", "--algo", args.algo, "--name", "prof", "--no-progress",
-           "--output", "out.json"]
     started = time.time()
-    wall, _ = _timed(cmd, cwd)
-    trials = []
-    for d in sorted((cwd / "tune_results" / "prof").glob("run_trial_*")):
-        lines = [json.loads(ln) for ln in (d / "result.json").read_text().splitlines()]
-        if lines:
-            first, last = lines[0], lines[-1]
-            # first report's wall clock minus its time_total_s: when the trial's process began
-            trials.append({"trial": last["trial_id"], "began_s": round(first["timestamp"] - first["time_total_s"] - started, 2),
-                           "total_s": round(last["time_total_s"], 2), "trainer_s": round(last["trainer_seconds"], 2),
-                           "setup_s": round(last["setup_seconds"], 2),
-                           "outside_trainer_s": round(last["time_total_s"] - last["trainer_seconds"], 2)})
+    wall, _ = pgservice(["tune", "--algo", args.algo, "--name", "prof", "--no-progress", "--output", "out.json"], cwd)
+    trials = [{"trial": t["trial_id"], "began_s": round(t["began_at"] - started, 2), "total_s": round(t["time_total_s"], 2),
+               "trainer_s": round(t["trainer_seconds"], 2), "setup_s": round(t["setup_seconds"], 2),
+               "outside_trainer_s": round(t["time_total_s"] - t["trainer_seconds"], 2)}
+              for t in trial_times(cwd / "tune_results", "prof")]
     concurrent = min(len(trials), os.cpu_count() or 1)
     share = sum(t["trainer_s"] for t in trials) / (wall * concurrent)
     print(f"{'trial':<14} {'began s':>8} {'total s':>8} {'trainer s':>10} {'setup s':>8} {'outside s':>10}")

@@ -30,15 +30,20 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 
 
-def pgservice(args: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
+def timed(cmd: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
+    """Run cmd in cwd as a user would (the embedded store under cwd, no cluster); its wall time."""
     env = {**{k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS")},
            "PGSERVICE_HOME": str(cwd)}
     started = time.perf_counter()
-    proc = subprocess.run([sys.executable, "-m", "pgservice", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True)
     wall = time.perf_counter() - started
     if proc.returncode != 0:
-        sys.exit(f"pgservice {' '.join(args)} failed:\n{proc.stderr[-3000:]}")
+        sys.exit(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
     return wall, proc
+
+
+def pgservice(args: list[str], cwd: Path) -> tuple[float, subprocess.CompletedProcess]:
+    return timed([sys.executable, "-m", "pgservice", *args], cwd)
 
 
 def trial_times(storage: Path, name: str) -> list[dict]:
@@ -49,6 +54,8 @@ def trial_times(storage: Path, name: str) -> list[dict]:
         if lines:
             first, last = json.loads(lines[0]), json.loads(lines[-1])
             out.append({"trial_id": last["trial_id"], "time_total_s": last["time_total_s"],
+                        # the first report's wall clock less its time_total_s: when the trial began
+                        "began_at": first["timestamp"] - first["time_total_s"],
                         "trainer_seconds": last["trainer_seconds"], "setup_seconds": last["setup_seconds"],
                         "first_report_s": first["time_total_s"], "reports": len(lines)})
     return out
