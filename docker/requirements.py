@@ -4,6 +4,7 @@ brings theirs). One per line on stdout, for `pip install -r`."""
 
 import re
 import sys
+
 import tomllib
 
 project = tomllib.load(open("pyproject.toml", "rb"))["project"]
