@@ -23,6 +23,7 @@ from typing import Any
 
 from pgservice.engine.lifecycle import State
 from pgservice.engine.results import validated_summary
+from pgservice.orchestration.progress import NO_PROGRESS
 from pgservice.orchestration.schedulers import PROGRESS
 from pgservice.strict_json import plain
 
@@ -37,7 +38,7 @@ def objective_of(rows: list[dict[str, Any]], progress: float | None = None) -> t
     if solved:
         score = solved * SOLVED_WEIGHT + mean_val
     else:
-        score = NO_VALIDATION_SCORE + (progress if progress is not None and math.isfinite(progress) else NO_VALIDATION_SCORE)
+        score = NO_VALIDATION_SCORE + (progress if progress is not None and math.isfinite(progress) else NO_PROGRESS)
     return float(score), solved, mean_val
 
 
