@@ -25,6 +25,7 @@ no longer drives exploration.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Any
 
@@ -137,11 +138,12 @@ def distribution_for(env: Any, config: Any) -> ActionDistribution:
 
 
 # -- per-rollout actors: called once per vector-env step ------------------------------------
-class StepActor:
+class StepActor(ABC):
     """Writes one step's actions for the inputs x [R, N, d+1] (a column of ones last) into out."""
 
-    def __call__(self, x: np.ndarray, out: np.ndarray) -> None:  # pragma: no cover - interface
-        raise NotImplementedError
+    @abstractmethod
+    def __call__(self, x: np.ndarray, out: np.ndarray) -> None:
+        """One vector-env step's actions, written into out."""
 
 
 @dataclass

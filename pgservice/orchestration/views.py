@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 import time
+from abc import ABC, abstractmethod
 from typing import Any
 
 from rich.console import Console
@@ -40,7 +41,7 @@ def number_or_dash(x: float | None, fmt: str = ".2f") -> str:
     return "-" if x is None or x != x else format(x, fmt)
 
 
-class _LiveView:
+class _LiveView(ABC):
     """A transient rich Live display of `table()`, on stderr (or the console given)."""
 
     def __init__(self, console: Console | None = None) -> None:
@@ -48,8 +49,9 @@ class _LiveView:
         self.console = console
         self.live: Live | None = None
 
+    @abstractmethod
     def table(self) -> Table:
-        raise NotImplementedError
+        """The table shown now."""
 
     def refresh(self) -> None:
         if self.live is not None:

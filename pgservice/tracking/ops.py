@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import sys
 import uuid
+from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -49,11 +50,12 @@ class RunStore:
 
 
 @dataclass
-class Op:
+class Op(ABC):
     label: ClassVar[str] = "op"  # names the op in error messages
 
+    @abstractmethod
     def apply(self, store: RunStore) -> None:
-        raise NotImplementedError
+        """Write this op into the store."""
 
 
 @dataclass
