@@ -241,40 +241,61 @@ def tune(
 @app.command("reproduce-ablation")
 def reproduce_ablation(
     config: Optional[Path] = typer.Option(None, "--config", help="ablation YAML [tune_configs/ablation.yaml]"),
+    study: str = typer.Option("ablation", help="ablation (the plan's variants), lr (each variant at every learning "
+                              "rate), readings (the variants under each reading of the report) or fidelity (lr, "
+                              "the rates chosen and confirmed, readings, the actor-critic sweep at them)"),
     repetitions: Optional[int] = typer.Option(None, help="repetitions per variant [the file's, 20]"),
     budget: Optional[int] = typer.Option(None, help=field_help("budget")),
     seed: int = typer.Option(0, help="seed of the first repetition"),
     tracking_uri: Optional[str] = typer.Option(None, "--tracking-uri", envvar="MLFLOW_TRACKING_URI", help="MLflow tracking URI [sqlite under ./mlruns]"),
-    experiment: str = typer.Option("pgservice-ablation", help="MLflow experiment"),
+    experiment: Optional[str] = typer.Option(None, help="MLflow experiment [pgservice-ablation, or pgservice-<study>]"),
     address: Optional[str] = typer.Option(None, envvar="RAY_ADDRESS", help="existing Ray cluster (host:port or auto) [a local Ray]"),
     storage: Optional[Path] = typer.Option(None, envvar="PGSERVICE_STORAGE", help="where Tune keeps its state [./tune_results]"),
-    name: Optional[str] = typer.Option(None, help="ablation name (Tune's experiment dir) [ablation-<time>]"),
+    name: Optional[str] = typer.Option(None, help="ablation name (Tune's experiment dir) [<study>-<time>]"),
     output_dir: Optional[Path] = typer.Option(None, "--output-dir", help="report directory [reports/<experiment>/]"),
     max_concurrent: Optional[int] = typer.Option(None, "--max-concurrent", help="variants trained at once [cluster CPUs]"),
+    sweep_samples: int = typer.Option(10, "--sweep-samples", help="fidelity: sets in the actor-critic sweep"),
+    sweep_repetitions: int = typer.Option(5, "--sweep-repetitions", help="fidelity: repetitions per sweep set"),
     progress: bool = typer.Option(True, "--progress/--no-progress", help="live view of trials"),
     log_models: bool = typer.Option(True, "--log-models/--no-log-models", help="log actor/critic models"),
     verbose: bool = typer.Option(False, "--verbose", help="show MLflow's and Ray's own start-up messages"),
 ) -> None:
-    """Train the four ablation variants (report §3) as Tune trials, then write the report."""
+    """Train the ablation's variants (report §3) as Tune trials, then write the report; --study lr,
+    readings or fidelity run issue 14's learning-rate study and readings of the report."""
     import datetime
 
     _quiet(verbose)
 
     from pgservice.engine.resources import machine_cpus
     from pgservice.orchestration.ablation import check_plan_resources, load_ablation
+    from pgservice.orchestration.fidelity import (
+        STUDIES,
+        base_rates,
+        check_base,
+        lr_study_plan,
+        readings_plan,
+        write_plan,
+    )
     from pgservice.orchestration.ray_cluster import check_ray_address
     from pgservice.orchestration.spec import sweep_name
-    from pgservice.orchestration.sweep import open_study, run_sweep
-    from pgservice.tracking.schema import Kind
+    from pgservice.orchestration.studies import StudySettings, run_fidelity, run_plan
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
+    if study not in STUDIES:
+        _fail(f"--study: {study!r} is not one of {', '.join(STUDIES)}")
     file = config or config_file("ablation.yaml")
     plan = load_ablation(file)
     reps = repetitions if repetitions is not None else plan.repetitions
     if reps < 1:
         _fail(f"--repetitions: must be at least 1 (got {reps})")
+    for flag, value in (("--sweep-samples", sweep_samples), ("--sweep-repetitions", sweep_repetitions)):
+        if value < 1:
+            _fail(f"{flag}: must be at least 1 (got {value})")
+    if study != "ablation":
+        check_base(plan)
     overrides = {k: v for k, v in {"budget": budget}.items() if v is not None}
-    experiment_name(experiment)
+    experiment = experiment_name(experiment) if experiment is not None else (
+        "pgservice-ablation" if study == "ablation" else f"pgservice-{study}")
     if name is not None:
         sweep_name(name, "--name")
     at_once = None if address else min(max_concurrent or machine_cpus(), len(plan.variants))
@@ -286,24 +307,34 @@ def reproduce_ablation(
     out_dir = (output_dir or embedded_root().parent / "reports" / experiment).expanduser().resolve()
     writable_dir(storage, "--storage")
     writable_dir(out_dir, "--output-dir")
-    ablation_name = name or f"ablation-{datetime.datetime.now():%Y%m%d-%H%M%S}"
+    ablation_name = name or f"{study}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
     if (storage / ablation_name).exists():
         _fail(f"--name: {ablation_name!r} exists in {storage}")
-    fields = dict(name=ablation_name, algo="ablation", space_file=str(Path(file).resolve()), search="random",
-                  num_samples=1, seed=seed, repetitions=reps, overrides=overrides, tracking_uri=uri,
-                  experiment=experiment, storage=str(storage), log_models=log_models, max_concurrent=max_concurrent,
-                  command=" ".join(sys.argv), study=Kind.ABLATION)
-    spec = open_study(fields, plan.variants, plan.fixed, address)
     console = _output_console()
-    console.print(f"ablation {spec.name!r}: {len(plan.variants)} variants x {reps} repetitions, "
-                  f"MLflow run {spec.sweep_run_id} at {uri}", soft_wrap=True)
-    run_sweep(spec, address=address, resume=False, progress=progress, console=console,
-              output=out_dir / "ablation_trials.json")
-    from pgservice.reporting.report import build_report
-
-    result = build_report(uri, experiment, out_dir, run_id=spec.sweep_run_id)
+    settings = StudySettings(tracking_uri=uri, experiment=experiment, storage=storage, address=address,
+                             log_models=log_models, max_concurrent=max_concurrent, progress=progress,
+                             command=" ".join(sys.argv))
+    if study == "fidelity":
+        result = run_fidelity(plan, ablation_name, reps, seed, overrides, settings, console, out_dir,
+                              config_file("actor_critic.yaml"),
+                              sweep={"num_samples": sweep_samples, "repetitions": sweep_repetitions})
+        console.print(f"fidelity report written to {result['dir']}/fidelity.md", soft_wrap=True)
+        for claim in result["data"]["readings"]["claims"]:
+            console.print(f"- {claim['claim']} ({claim['a']} vs {claim['b']}): "
+                          + (f"supported under ({'), ('.join(claim['supported_under'])})" if claim["supported_under"]
+                             else "not supported under any reading"), soft_wrap=True)
+        _next_steps(console, uri, result["data"]["runs"]["readings"], "ablation")
+        return
+    if study == "ablation":
+        plan_file = Path(file)
+    else:
+        data = lr_study_plan(plan) if study == "lr" else readings_plan(plan, base_rates(plan))
+        plan_file = storage / ablation_name / "plan.yaml"
+        plan = write_plan(data, plan_file)
+        check_plan_resources(plan, {**overrides, "repetitions": reps, "seed": seed}, at_once)
+    result = run_plan(plan_file, plan, ablation_name, reps, seed, overrides, settings, console, out_dir)
     _print_report(console, result)
-    _next_steps(console, uri, spec.sweep_run_id, "ablation")
+    _next_steps(console, uri, result["run_id"], "ablation")
 
 
 @app.command()

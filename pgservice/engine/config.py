@@ -75,7 +75,12 @@ class TrainConfig(BaseModel):
     validation_episodes: int = Field(1000, ge=1, description="episodes per validation")
     validation_threshold: float | None = Field(None, description="validation mean return that passes "
                                                 "[the env's preset, else Gymnasium's reward_threshold]")
-    validation_policy: Literal["sample", "greedy"] = Field("sample", description="clean-policy actions")
+    validation_policy: Literal["sample", "greedy", "explore"] = Field(
+        "sample", description="validation's actions: sampled from the clean policy, its most probable action, or "
+        "explore: with the exploration noise at the sigma training ended with (the authors' code)")
+    log_prob: Literal["clean", "noisy"] = Field(
+        "clean", description="Discrete actions: the loss's log pi(a|s) from the clean softmax (SPEC.md) or from the "
+        "noisy, clipped and renormalised weights the action was sampled from (the authors' code)")
     max_attempts: int = Field(4, ge=1, description="validation attempts per repetition")
     retrain_min: int = Field(10, ge=0, description="k at a validation score of 475")
     retrain_max: int = Field(100, ge=0, description="k at a validation score of 0")

@@ -33,7 +33,7 @@ import numpy as np
 import torch
 from scipy.special import expit
 
-from pgservice.engine.losses import gaussian_log_prob, log_probs
+from pgservice.engine.losses import gaussian_log_prob, log_probs, noisy_log_probs
 from pgservice.engine.policy import NumpyPolicy, explore_probabilities, sample_actions, softmax_numpy
 
 DRAW_CHUNK = 64  # steps of random numbers drawn per call; fixed, so runs are reproducible
@@ -54,19 +54,26 @@ class Categorical:
         self.transforms = self.start != 0
 
     def step_actor(self, policy: NumpyPolicy, rng: np.random.Generator, shape: tuple[int, int], mode: str,
-                   sigma: np.ndarray | None = None) -> StepActor:
+                   sigma: np.ndarray | None = None, record_noise: bool = False) -> StepActor:
         """mode: 'explore' (the report's rule with sigma [R]), 'sample' (the clean policy) or
-        'greedy' (its most probable action)."""
+        'greedy' (its most probable action). record_noise (explore): the actor keeps each
+        step's noise g for the rollout's record (log_prob: noisy), on the general path."""
         sig = None if mode != "explore" or sigma is None else np.asarray(sigma, np.float64).reshape(-1, 1, 1)
-        if self.n == 2:
+        if self.n == 2 and not (record_noise and sig is not None):
             return _TwoActions(policy, rng, shape, sig, greedy=mode == "greedy")
-        return _NActions(policy, rng, shape, self.n, sig, greedy=mode == "greedy")
+        return _NActions(policy, rng, shape, self.n, sig, greedy=mode == "greedy",
+                         record_noise=record_noise and sig is not None)
 
     def to_env(self, actions: np.ndarray) -> np.ndarray:
         return actions + self.start
 
-    def log_prob(self, logits: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None) -> torch.Tensor:
-        """log pi(a_t|s_t) of the clean softmax (SPEC.md: the noise does not enter the loss)."""
+    def log_prob(self, logits: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None,
+                 noise: torch.Tensor | None = None) -> torch.Tensor:
+        """log pi(a_t|s_t) of the clean softmax (SPEC.md: the noise does not enter the loss), or
+        with the step's recorded noise g ([..., n]) log of the clipped, renormalised weights the
+        action was sampled from (log_prob: noisy, the authors' code)."""
+        if noise is not None:
+            return noisy_log_probs(logits, actions, noise)
         return log_probs(logits, actions)
 
 
@@ -91,7 +98,7 @@ class DiagonalGaussian:
         return sigma * self.scale
 
     def step_actor(self, policy: NumpyPolicy, rng: np.random.Generator, shape: tuple[int, int], mode: str,
-                   std: np.ndarray | None = None) -> StepActor:
+                   std: np.ndarray | None = None, record_noise: bool = False) -> StepActor:
         """mode 'explore' samples around the mean with std ([R, A] or [A]); any other mode
         acts with the mean (SPEC.md: validation acts with the mean)."""
         if mode != "explore":
@@ -102,7 +109,8 @@ class DiagonalGaussian:
         """Clipped to the Box bounds (only what the env is sent; the rollout keeps the sample)."""
         return np.clip(actions, self.low, self.high)
 
-    def log_prob(self, mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None) -> torch.Tensor:
+    def log_prob(self, mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor | None = None,
+                 noise: torch.Tensor | None = None) -> torch.Tensor:
         """log N(a; mean, diag(std^2)) of the unclipped sample, summed over the action dimensions."""
         return gaussian_log_prob(mean, actions, std)
 
@@ -122,6 +130,9 @@ def distribution_for(env: Any, config: Any) -> ActionDistribution:
             raise ConfigError(f"config: action_scale and action_std are for Box actions; {env.env_id} has Discrete "
                               "actions")
         return Categorical(env.n_actions, env.action_start)
+    if config.log_prob != "clean":
+        raise ConfigError(f"config: log_prob: noisy is for Discrete actions; {env.env_id} has Box actions, whose "
+                          "log-probability is already the sampled action's")
     low, high = np.asarray(env.action_low, np.float64), np.asarray(env.action_high, np.float64)
     if config.action_scale is not None:
         scale = np.asarray(config.action_scale, np.float64)
@@ -169,9 +180,11 @@ class _NActions(StepActor):
     """Softmax, the exploration rule and inverse-CDF sampling for any number of actions."""
 
     def __init__(self, policy: NumpyPolicy, rng: np.random.Generator, shape: tuple[int, int], n: int,
-                 sigma: np.ndarray | None, greedy: bool) -> None:
+                 sigma: np.ndarray | None, greedy: bool, record_noise: bool = False) -> None:
         self.policy, self.rng, self.shape, self.n, self.sigma, self.greedy = policy, rng, shape, n, sigma, greedy
         self.i = DRAW_CHUNK
+        self.records_noise = record_noise  # rollout.play keeps step_noise, the g of the last step, [R, N, n]
+        self.step_noise: np.ndarray | None = None
 
     def __call__(self, x: np.ndarray, out: np.ndarray) -> None:
         logits = self.policy.logits(x)
@@ -190,6 +203,7 @@ class _NActions(StepActor):
         probs = softmax_numpy(np.array(logits, dtype=np.float64))
         if self.noise is not None:
             probs = explore_probabilities(probs, 1.0, self.noise[i])
+            self.step_noise = self.noise[i]
         np.copyto(out, sample_actions(probs, self.uniform[i]).reshape(out.shape))
 
 

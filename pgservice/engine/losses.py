@@ -27,6 +27,21 @@ def log_probs(logits: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
     return torch.log_softmax(logits, dim=-1).gather(-1, actions.unsqueeze(-1)).squeeze(-1)
 
 
+def noisy_log_probs(logits: torch.Tensor, actions: torch.Tensor, noise: torch.Tensor) -> torch.Tensor:
+    """log q(a_t|s_t) of the distribution the action was sampled from: w = max(softmax(l) + g, 0),
+    q = w / sum(w), with the step's noise g ([..., n], already times sigma); where every weight
+    clipped to zero the clean softmax was used (policy.explore_probabilities). The gradient
+    flows through the softmax; a clipped weight has none."""
+    p = torch.softmax(logits, dim=-1)
+    w = torch.clamp(p + noise.to(p.dtype), min=0.0)
+    total = w.sum(-1, keepdim=True)
+    dead = total <= 0.0
+    w = torch.where(dead, p, w)
+    total = torch.where(dead, torch.ones_like(total), total)
+    chosen = w.gather(-1, actions.unsqueeze(-1)).squeeze(-1)
+    return torch.log(chosen.clamp_min(torch.finfo(p.dtype).tiny)) - torch.log(total.squeeze(-1))
+
+
 def gaussian_log_prob(mean: torch.Tensor, actions: torch.Tensor, std: torch.Tensor) -> torch.Tensor:
     """log N(a; mean, diag(std^2)) summed over the last (action) axis: [..., A] -> [...].
 

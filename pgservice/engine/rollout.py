@@ -38,6 +38,7 @@ class Rollout:
     rewards: np.ndarray  # [R, f, T] float32
     lengths: np.ndarray  # [R, f] int64
     terminated: np.ndarray  # [R, f] bool: ended by termination (False: truncation)
+    noise: np.ndarray | None = None  # [R, f, T, n] float32: each step's exploration noise g (log_prob: noisy)
 
     @property
     def mask(self) -> np.ndarray:
@@ -120,6 +121,8 @@ def play(
     # one slot is reused.
     obs_buf = np.ones((cap + 1 if record else 1, n, obs_dim + 1), dtype=np.float32)
     act_buf = np.empty((cap if record else 1, n, *act_shape), dtype=act_dtype)
+    keep_noise = record and getattr(actor, "records_noise", False)  # the step actor keeps its g (log_prob: noisy)
+    noise_buf = np.zeros((cap, n, distribution.out_dim), dtype=np.float32) if keep_noise else None
     rew_buf = np.empty((cap, n), dtype=np.float32)
     done_buf = np.empty((cap, n), dtype=bool)
     term_buf = np.empty((cap, n), dtype=bool)
@@ -135,10 +138,14 @@ def play(
             if record:
                 obs_buf = _grow(obs_buf, cap + 1, fill=1.0)
                 act_buf = _grow(act_buf, cap)
+                if noise_buf is not None:
+                    noise_buf = _grow(noise_buf, cap)
         slot = t if record else 0
         x = obs_buf[slot].reshape(repetitions, per_repetition, obs_dim + 1)
         actions = act_buf[slot]
         actor(x, actions)
+        if noise_buf is not None:
+            noise_buf[slot] = actor.step_noise.reshape(n, -1)
         sent = actions if clip is None else clip(actions)
         done = done_buf[t]
         nxt = obs_buf[t + 1 if record else 0]
@@ -181,6 +188,7 @@ def play(
         rewards=rew_buf[:horizon].T.reshape(*shape, horizon),
         lengths=lengths.reshape(shape),
         terminated=terminated.reshape(shape),
+        noise=None if noise_buf is None else noise_buf[:horizon].swapaxes(0, 1).reshape(*shape, horizon, -1),
     )
 
 

@@ -127,7 +127,8 @@ class Trainer:
         rows = list(self.active)
         env = self.pool.get(len(rows) * n_eps)
         explore = self.exploration()
-        actor = self.dist.step_actor(self.actor.numpy_policy(), self.rng, (len(rows), n_eps), "explore", explore)
+        actor = self.dist.step_actor(self.actor.numpy_policy(), self.rng, (len(rows), n_eps), "explore", explore,
+                                     record_noise=self.config.log_prob == "noisy")
         roll = play(env, actor, len(rows), n_eps, self.rng, distribution=self.dist)
         self.train_steps += roll.steps
         a_loss, c_loss = self.update(roll)
@@ -179,15 +180,18 @@ class Trainer:
         """1000 episodes (validation_episodes) of the frozen clean policy, as one batch.
 
         A categorical policy samples its actions (or, validation_policy greedy, takes the
-        most probable); a Gaussian acts with its mean, clipped to the Box (SPEC.md)."""
+        most probable); a Gaussian acts with its mean, clipped to the Box (SPEC.md).
+        validation_policy explore: both act as in training, with the exploration noise at
+        the sigma (or std) of this moment, the one training ended with (the authors' code)."""
         cfg = self.config
         life = self.lifecycles[index]
         started = time.perf_counter()
         env = self.pool.get(cfg.validation_episodes)
         rng = np.random.default_rng([self.seeds[index], life.attempts + 1, 0xA11D])
-        mode = "greedy" if cfg.validation_policy == "greedy" else "sample"
+        mode = {"greedy": "greedy", "explore": "explore"}.get(cfg.validation_policy, "sample")
+        noise = self.exploration()[row:row + 1] if mode == "explore" else None
         actor = self.dist.step_actor(self.actor.numpy_policy(slice(row, row + 1)), rng, (1, cfg.validation_episodes),
-                                     mode)
+                                     mode, noise)
         roll = play(env, actor, 1, cfg.validation_episodes, rng, record=False, distribution=self.dist)
         seconds = time.perf_counter() - started
         self.validation_seconds += seconds

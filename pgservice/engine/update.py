@@ -100,6 +100,7 @@ def update(roll: Rollout, rule: UpdateRule, dist: ActionDistribution, actor: Lea
         rule.variant, roll.rewards, values, roll.lengths, roll.terminated, rule.gamma, rule.depth,
         bootstrap_truncation=rule.bootstrap_truncation)
     actions = torch.from_numpy(pack.gather(roll.actions))
+    noise = None if roll.noise is None else torch.from_numpy(pack.gather(roll.noise))  # log_prob: noisy
     w = torch.from_numpy(pack.gather(weights.astype(np.float32)))
     target_p = None if targets is None else torch.from_numpy(pack.gather(targets.astype(np.float32)))
     if actor.log_std is not None:
@@ -126,7 +127,8 @@ def update(roll: Rollout, rule: UpdateRule, dist: ActionDistribution, actor: Lea
 
         x = take(obs)
         chunk_std = None if std_t is None else (std_t if rows is None else std_t[rows])
-        logp = dist.log_prob(actor.net.forward(x, rows), take(actions), chunk_std)
+        logp = dist.log_prob(actor.net.forward(x, rows), take(actions), chunk_std,
+                             None if noise is None else take(noise))
         loss_a = actor_loss(logp, take(w), take(valid), trajectories=f)
         total = loss_a.sum()
         if c is not None:

@@ -83,7 +83,9 @@ def compare(ours: dict[str, Any], paper: dict[str, Any]) -> dict[str, Any]:
 
 
 def claims(numbers: dict[str, dict[str, Any]], seed: int = 0) -> list[dict[str, Any]]:
-    """The report's two claims, each tested with a rank test and a bootstrap CI."""
+    """The report's claims (its three orderings: bootstrap-only and full AC reach the criterion
+    before baseline-only, full AC validates highest), each tested with a one-sided rank test
+    and a bootstrap CI."""
     from scipy import stats
 
     out = []
@@ -118,6 +120,10 @@ def claims(numbers: dict[str, dict[str, Any]], seed: int = 0) -> list[dict[str, 
         test("ac-bootstrap", "ac-baseline", numbers["ac-bootstrap"]["criterion_episodes"]["values"],
              numbers["ac-baseline"]["criterion_episodes"]["values"], "less", "episodes to the training criterion",
              "Bootstrapping converges faster than baseline subtraction")
+    if "ac-full" in numbers and "ac-baseline" in numbers:  # the report: full AC converges "like bootstrap only"
+        test("ac-full", "ac-baseline", numbers["ac-full"]["criterion_episodes"]["values"],
+             numbers["ac-baseline"]["criterion_episodes"]["values"], "less", "episodes to the training criterion",
+             "The full actor-critic converges faster than baseline subtraction")
     if "ac-full" in numbers:
         for other in ("ac-bootstrap", "ac-baseline", "reinforce"):
             if other in numbers:

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from pgservice.engine.config import REPORT_ENV
+from pgservice.reporting.fidelity import design_of, lr_section, reading_of, readings_section
 from pgservice.reporting.figures import figures, group_label, study_protocol
 from pgservice.reporting.numbers import PAPER_ABLATION, PAPER_SWEEP, claims, compare, finite_or_none, group_numbers
 from pgservice.strict_json import json_safe
@@ -46,8 +47,10 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
                 *(["paper episodes"] if on_report_env else []), "attempts (mean)", "wall s"]
         lines = header + [f"## Ablation (report §3) on {env}", "", "| " + " | ".join(cols) + " |",
                           "|" + "---|" * len(cols)]
+        design = design_of(list(numbers))  # an lr study or a readings study (reporting/fidelity.py), or None
         for name, num in numbers.items():
-            paper = PAPER_ABLATION.get(name) if on_report_env else None
+            reading = reading_of(name) if design == "readings" else None
+            paper = PAPER_ABLATION.get(reading[1] if reading else name) if on_report_env else None
             cmp = compare(num, paper) if paper else None
             data["variants"][name] = {**num, "paper": paper, "comparison": cmp}
             ce = num["criterion_episodes"]
@@ -61,9 +64,17 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
                 cells.append(str(paper["training_episodes"]) if paper else "-")
             cells += [dash_or(num["validation_attempts_mean"], ".2f"), dash_or(num["wall_seconds"], ".0f")]
             lines.append("| " + " | ".join(cells) + " |")
-        if on_report_env:  # the report's claims are about CartPole-v1
+        if on_report_env and design is None:  # the report's claims are about CartPole-v1
             data["claims"] = claims(numbers)
             lines += ["", "## The report's claims, tested", ""] + [f"- {c['words']}" for c in data["claims"]]
+        if design == "lr":
+            lr_lines, data["lr"], figure = lr_section(numbers, out_dir)
+            lines += [""] + lr_lines
+            if figure:
+                files["lr study"] = figure
+        elif design == "readings":
+            read_lines, data["readings"] = readings_section(numbers) if on_report_env else ([], {})
+            lines += [""] + read_lines
         json_name = "ablation.json"
     else:
         algo = str(study.parent.get("params.algo", ""))

@@ -90,7 +90,7 @@ def load_study(tracking_uri: str, experiment: str, run_id: str | None = None) ->
         groups.append(Group(str(name), trial, mine.sort_values("_order"),
                             pruned_at=int(pruned) if isinstance(pruned, str) and pruned.isdigit() else None))
     if kind == Kind.ABLATION:
-        groups.sort(key=lambda g: VARIANT_ORDER.index(g.name) if g.name in VARIANT_ORDER else len(VARIANT_ORDER))
+        groups.sort(key=_ablation_order)
     else:  # completed sets by objective, then the sets the scheduler stopped
         groups.sort(key=lambda g: (g.pruned_at is not None,
                                    -float(g.trial_run.get(metric_column(Metric.OBJECTIVE), -1e18) or -1e18)))
@@ -99,6 +99,26 @@ def load_study(tracking_uri: str, experiment: str, run_id: str | None = None) ->
             for _, rep in g.reps.iterrows():
                 _read_repetition(client, g, rep, tmp)
     return Study(kind, experiment, tracking_uri, parent, groups)
+
+
+def _ablation_order(g: Group) -> tuple:
+    """SPEC.md's order of the variants; cells of a fidelity study (`b.ac-full`,
+    `ac-full.lra0.001.lrc0.01`) by reading, then variant, then their rates."""
+    parts = g.name.split(".")
+    at = next((i for i, p in enumerate(parts) if p in VARIANT_ORDER), None)
+    if at is None:
+        return ("", len(VARIANT_ORDER), 0.0, 0.0, g.name)
+    rates = [float(p) for p in (g.trial_run.get("params.lr_actor"), g.trial_run.get("params.lr_critic"))
+             if _number(p)]
+    return (".".join(parts[:at]), VARIANT_ORDER.index(parts[at]), *(rates + [0.0, 0.0])[:2], g.name)
+
+
+def _number(x) -> bool:
+    try:
+        float(x)
+        return True
+    except (TypeError, ValueError):
+        return False
 
 
 def _read_repetition(client, group: Group, rep: pd.Series, tmp: str) -> None:

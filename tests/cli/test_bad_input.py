@@ -132,6 +132,8 @@ OTHER = [
     (["reproduce-ablation", "--repetitions", "0"], "repetitions"),
     (["reproduce-ablation", "--config", "missing.yaml"], "missing.yaml"),
     (["reproduce-ablation", "--budget", "10"], "budget"),
+    (["reproduce-ablation", "--study", "everything"], "--study"),
+    (["reproduce-ablation", "--study", "fidelity", "--sweep-samples", "0"], "--sweep-samples"),
     (["report", "--experiment", "no-such-experiment"], "no-such-experiment"),
     (["report", "--experiment", "populated", "--run-id", "0123456789abcdef"], "0123456789abcdef"),
     (["report", "--experiment", "populated", "--tracking-uri", "http://127.0.0.1:9"], "unreachable"),
@@ -247,6 +249,15 @@ def test_tune_space_whose_grid_points_combine_into_a_bad_config(home, before, tm
 @pytest.mark.parametrize("args,needle", OTHER, ids=[" ".join(c[0]) for c in OTHER])
 def test_ablation_and_report(home, before, args, needle):
     _run_case(home, before, [*args, *(["--no-progress"] if args[0] == "reproduce-ablation" else [])], needle)
+
+
+def test_fidelity_study_of_a_plan_without_a_full_actor_critic(home, before, tmp_path):
+    """The rates are chosen by ac-full's cells: a plan without one is refused before any work."""
+    f = tmp_path / "plan.yaml"
+    f.write_text("variants: {reinforce: {algo: reinforce}}\n")
+    for study in ("lr", "readings", "fidelity"):
+        _run_case(home, before, ["reproduce-ablation", "--study", study, "--config", str(f), "--no-progress"],
+                  "--study needs an ac-full variant")
 
 
 def _corrupt_checkpoints(h: Path) -> None:

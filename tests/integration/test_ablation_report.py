@@ -17,17 +17,18 @@ pytestmark = pytest.mark.slow
 FAST = {"budget": 200, "criterion": 20.0, "criterion_window": 20, "validation_episodes": 40,
         "validation_threshold": 25.0}
 SETS = {"sigma": 0.0449, "gamma": 0.995, "update_every": 10, "depth": 100}
+VARIANTS = {  # the four of SPEC.md with the report's selected sets
+    "reinforce": {"algo": "reinforce", "sigma": 0.0671, "gamma": 0.9975, "update_every": 10},
+    "ac-baseline": {"algo": "actor-critic", "bootstrap": False, "baseline": True, **SETS},
+    "ac-bootstrap": {"algo": "actor-critic", "bootstrap": True, "baseline": False, **SETS},
+    "ac-full": {"algo": "actor-critic", "bootstrap": True, "baseline": True, **SETS},
+}
 
 
 @pytest.fixture(scope="module")
 def ablation(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("ablation")
-    plan = {"repetitions": 3, "fixed": FAST, "variants": {
-        "reinforce": {"algo": "reinforce", "sigma": 0.0671, "gamma": 0.9975, "update_every": 10},
-        "ac-baseline": {"algo": "actor-critic", "bootstrap": False, "baseline": True, **SETS},
-        "ac-bootstrap": {"algo": "actor-critic", "bootstrap": True, "baseline": False, **SETS},
-        "ac-full": {"algo": "actor-critic", "bootstrap": True, "baseline": True, **SETS},
-    }}
+    plan = {"repetitions": 3, "fixed": FAST, "variants": VARIANTS}
     (cwd / "ablation.yaml").write_text(yaml.safe_dump(plan))
     proc = run_cli(["reproduce-ablation", "--config", "ablation.yaml", "--no-progress", "--experiment", "abl",
                     "--output-dir", "rep", "--no-log-models"], cwd, timeout=1200)

@@ -1,0 +1,163 @@
+"""Issue 14's fidelity study: which reading of the report reproduces its ablation.
+
+Three designs over an ablation plan (tune_configs/ablation.yaml's four variants), each one
+ablation study (one Tune trial per cell, `repetitions` repetitions each), its plan written
+out as YAML beside Tune's state so trials and `--resume` read the same cells:
+
+- the **learning-rate study** (`--study lr`): every actor-critic variant x LR_CRITIC x
+  LR_ACTOR, and REINFORCE x LR_ACTOR (26 cells with the defaults), cells named
+  `<variant>.lra<lr_actor>[.lrc<lr_critic>]`;
+- the **readings** (`--study readings`): the four variants under each of READINGS, fixed
+  before any claim was looked at, cells named `<reading>.<variant>`;
+- `--study fidelity` runs the lr study, picks the rates by RATE_RULE, confirms them on
+  fresh seeds, runs the readings with (b) at those rates, and re-runs the default
+  actor-critic sweep at them (orchestration/studies.py drives the stages).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from pgservice.engine.config import ConfigError, build_config
+from pgservice.orchestration.ablation import AblationPlan, load_ablation
+
+LR_ACTOR = (1e-3, 3e-3)
+LR_CRITIC = (1e-3, 3e-3, 1e-2, 3e-2)
+SPEC_RATES = {"lr_actor": 1e-3, "lr_critic": 1e-3}  # SPEC.md's defaults (the authors' code comments)
+AC_VARIANTS = ("ac-baseline", "ac-bootstrap", "ac-full")
+
+# The readings, fixed up front (issue 14). Each is what is set on top of the plan's variants:
+# `all` for every variant, `critic` for the actor-critic ones, `reinforce` for REINFORCE;
+# the string "study" stands for the rates RATE_RULE picked.
+READINGS: dict[str, dict[str, Any]] = {
+    "a": {"words": "SPEC.md's defaults (Adam 1e-3 for both networks)", "all": dict(SPEC_RATES)},
+    "b": {"words": "(a) with the learning-rate study's rates", "all": dict(SPEC_RATES), "rates": "study"},
+    "c": {"words": "the authors' reading: log-probability of the noisy (clipped, renormalised) distribution, "
+                   "no bootstrap at the time limit, REINFORCE sigma 0.6571 as printed, validation with the "
+                   "exploration noise at the sigma training ended with",
+          "all": {**SPEC_RATES, "log_prob": "noisy", "truncation": "cut", "validation_policy": "explore"},
+          "reinforce": {"sigma": 0.6571}},
+    "greedy": {"words": "(b) validated with greedy actions (the most probable action)",
+               "all": {**SPEC_RATES, "validation_policy": "greedy"}, "rates": "study"},
+}
+FIXED_READINGS = ("a", "b", "c")  # the three of the issue; "greedy" answers the mean-validation question only
+
+RATE_RULE = ("the actor-critic rates (lr_actor, lr_critic) are those of the ac-full cell with the smallest mean "
+             "episodes to the criterion among the ac-full cells that validate every repetition; REINFORCE's "
+             "lr_actor by the same rule over its cells; where no cell validates every repetition, the most "
+             "validated, then the fewest episodes; ties go to the smaller rates")
+
+
+def _rate(x: float) -> str:
+    return f"{x:g}"
+
+
+def lr_cell_name(variant: str, lr_actor: float, lr_critic: float | None) -> str:
+    return f"{variant}.lra{_rate(lr_actor)}" + ("" if lr_critic is None else f".lrc{_rate(lr_critic)}")
+
+
+def _is_reinforce(values: dict[str, Any]) -> bool:
+    return values.get("algo", "reinforce") == "reinforce"
+
+
+def lr_study_plan(base: AblationPlan, lr_actor=LR_ACTOR, lr_critic=LR_CRITIC) -> dict[str, Any]:
+    """The lr study's plan data: each of base's variants at every rate it has."""
+    variants: dict[str, dict[str, Any]] = {}
+    for name, values in base.variants.items():
+        for a in lr_actor:
+            if _is_reinforce({**base.fixed, **values}):
+                variants[lr_cell_name(name, a, None)] = {**values, "lr_actor": a}
+                continue
+            for c in lr_critic:
+                variants[lr_cell_name(name, a, c)] = {**values, "lr_actor": a, "lr_critic": c}
+    return {"repetitions": base.repetitions, "fixed": dict(base.fixed), "variants": variants}
+
+
+def readings_plan(base: AblationPlan, rates: dict[str, dict[str, float]],
+                  readings: tuple[str, ...] = tuple(READINGS)) -> dict[str, Any]:
+    """The readings' plan data: base's variants under each reading; `rates` {"actor-critic":
+    {lr_actor, lr_critic}, "reinforce": {lr_actor}} fills the readings that take the study's."""
+    variants: dict[str, dict[str, Any]] = {}
+    for reading in readings:
+        spec = READINGS[reading]
+        for name, values in base.variants.items():
+            reinforce = _is_reinforce({**base.fixed, **values})
+            cell = {**values, **spec.get("all", {})}
+            if spec.get("rates") == "study":
+                cell.update(rates["reinforce" if reinforce else "actor-critic"])
+            cell.update(spec.get("reinforce" if reinforce else "critic", {}))
+            variants[f"{reading}.{name}"] = cell
+    return {"repetitions": base.repetitions, "fixed": dict(base.fixed), "variants": variants}
+
+
+def write_plan(data: dict[str, Any], path: Path) -> AblationPlan:
+    """The plan as YAML at path (the study's trials read it), validated by loading it back."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return load_ablation(path)
+
+
+def choose(cells: list[dict[str, Any]]) -> dict[str, Any] | None:
+    """RATE_RULE over cells [{lr_actor, lr_critic, validated, repetitions, episodes_mean}]."""
+    def key(c: dict[str, Any]):
+        full = c["validated"] == c["repetitions"]
+        episodes = c["episodes_mean"] if c["episodes_mean"] is not None else math.inf
+        return (not full, -c["validated"], episodes, c["lr_actor"], c.get("lr_critic") or 0.0)
+
+    return min(cells, key=key) if cells else None
+
+
+def choose_rates(numbers: dict[str, dict[str, Any]], params: dict[str, dict[str, Any]]) -> dict[str, Any]:
+    """The rates RATE_RULE picks from an lr study's numbers (report/group_numbers per cell) and
+    each cell's config params {variant, lr_actor, lr_critic}."""
+    def cells(variant: str) -> list[dict[str, Any]]:
+        return [{"cell": name, "lr_actor": params[name]["lr_actor"],
+                 "lr_critic": params[name]["lr_critic"] if variant != "reinforce" else None,
+                 "validated": num["validated"], "repetitions": num["repetitions"],
+                 "episodes_mean": num["criterion_episodes"]["mean"]}
+                for name, num in numbers.items() if params[name]["variant"] == variant]
+
+    ac = choose(cells("ac-full"))
+    rf = choose(cells("reinforce"))
+    if ac is None:
+        raise ConfigError("--study: the learning-rate study has no ac-full cell to choose rates from")
+    return {"actor-critic": {"lr_actor": ac["lr_actor"], "lr_critic": ac["lr_critic"]},
+            "reinforce": {"lr_actor": rf["lr_actor"] if rf else SPEC_RATES["lr_actor"]},
+            "cells": {"ac-full": ac, "reinforce": rf}, "rule": RATE_RULE}
+
+
+def cell_params(plan: AblationPlan) -> dict[str, dict[str, Any]]:
+    """Each cell's variant and rates, from its config."""
+    out = {}
+    for name in plan.variants:
+        cfg = plan.config(name)
+        out[name] = {"variant": cfg.variant, "lr_actor": cfg.lr_actor, "lr_critic": cfg.lr_critic}
+    return out
+
+
+def check_base(base: AblationPlan) -> None:
+    """The fidelity designs need the ablation's variants: an ac-full variant at least."""
+    variants = {build_config({**base.fixed, **v}).variant for v in base.variants.values()}
+    if "ac-full" not in variants:
+        raise ConfigError(f"{base.source}: --study needs an ac-full variant (bootstrap and baseline) to choose "
+                          "the actor-critic rates by")
+
+
+STUDIES = ("ablation", "lr", "readings", "fidelity")
+
+
+def base_rates(plan: AblationPlan) -> dict[str, dict[str, float]]:
+    """The rates reading (b) takes when no lr study ran: the plan's own ac-full and REINFORCE
+    rates (tune_configs/ablation.yaml carries the ones the study chose)."""
+    out: dict[str, dict[str, float]] = {"reinforce": {"lr_actor": SPEC_RATES["lr_actor"]}}
+    for name in plan.variants:
+        cfg = plan.config(name)
+        if cfg.variant == "ac-full":
+            out["actor-critic"] = {"lr_actor": cfg.lr_actor, "lr_critic": cfg.lr_critic}
+        elif cfg.variant == "reinforce":
+            out["reinforce"] = {"lr_actor": cfg.lr_actor}
+    return out
