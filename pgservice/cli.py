@@ -15,6 +15,7 @@ from typing import Any, Optional
 import typer
 
 from pgservice.config_flags import config_values, field_help, with_config_flags
+from pgservice.console import claim_verdicts
 from pgservice.console import next_steps as _next_steps
 from pgservice.console import print_report as _print_report
 from pgservice.console import quiet as _quiet
@@ -268,17 +269,10 @@ def reproduce_ablation(
 
     from pgservice.engine.resources import machine_cpus
     from pgservice.orchestration.ablation import check_plan_resources, load_ablation
-    from pgservice.orchestration.fidelity import (
-        STUDIES,
-        base_rates,
-        check_base,
-        lr_study_plan,
-        readings_plan,
-        write_plan,
-    )
     from pgservice.orchestration.ray_cluster import check_ray_address
     from pgservice.orchestration.spec import sweep_name
-    from pgservice.orchestration.studies import StudySettings, run_fidelity, run_plan
+    from pgservice.pipeline import StudySettings, run_fidelity, run_plan, write_plan
+    from pgservice.studies import STUDIES, base_rates, check_base, lr_study_plan, readings_plan
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
     if study not in STUDIES:
@@ -319,10 +313,8 @@ def reproduce_ablation(
                               config_file("actor_critic.yaml"),
                               sweep={"num_samples": sweep_samples, "repetitions": sweep_repetitions})
         console.print(f"fidelity report written to {result['dir']}/fidelity.md", soft_wrap=True)
-        for claim in result["data"]["readings"]["claims"]:
-            console.print(f"- {claim['claim']} ({claim['a']} vs {claim['b']}): "
-                          + (f"supported under ({'), ('.join(claim['supported_under'])})" if claim["supported_under"]
-                             else "not supported under any reading"), soft_wrap=True)
+        for line in claim_verdicts(result["data"]["readings"]["claims"]):
+            console.print(line, soft_wrap=True)
         _next_steps(console, uri, result["data"]["runs"]["readings"], "ablation")
         return
     if study == "ablation":

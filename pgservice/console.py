@@ -36,3 +36,12 @@ def print_report(console, result) -> None:
     console.print(f"report written to {result['dir']}/report.md ({result['json']}, {len(result['files'])} figures)")
     for claim in result["data"].get("claims", []):
         console.print(f"- {claim['words']}")
+    for line in claim_verdicts(result["data"].get("readings", {}).get("claims", [])):
+        console.print(line, soft_wrap=True)
+
+
+def claim_verdicts(claims: list[dict]) -> list[str]:
+    """A readings study's claims, one line each: under which readings each is supported (Holm)."""
+    return [f"- {c['claim']} ({c['a']} vs {c['b']}): "
+            + (f"supported under ({'), ('.join(c['supported_under'])})" if c["supported_under"]
+               else "not supported under any reading") for c in claims]

@@ -10,7 +10,6 @@ report` adds these sections to the ablation table for either, and `reproduce-abl
 from __future__ import annotations
 
 import json
-import re
 from pathlib import Path
 from typing import Any
 
@@ -18,37 +17,10 @@ import numpy as np
 
 from pgservice.reporting.numbers import PAPER_ABLATION, PAPER_SWEEP, claims
 from pgservice.strict_json import json_safe
+from pgservice.studies import RATE_RULE, READINGS, choose_rates, lr_of, reading_of
+from pgservice.tracking.study_runs import log_files
 
-LR_CELL = re.compile(r"(?P<variant>.+?)\.lra(?P<lra>[0-9.e+-]+?)(?:\.lrc(?P<lrc>[0-9.e+-]+))?")
 VARIANTS = ("reinforce", "ac-baseline", "ac-bootstrap", "ac-full")
-
-
-def reading_of(name: str) -> tuple[str, str] | None:
-    """(reading, variant) of a readings cell name, else None."""
-    from pgservice.orchestration.fidelity import READINGS
-
-    reading, _, variant = name.partition(".")
-    return (reading, variant) if reading in READINGS and variant else None
-
-
-def lr_of(name: str) -> tuple[str, float, float | None] | None:
-    """(variant, lr_actor, lr_critic or None) of an lr cell name, else None."""
-    m = LR_CELL.fullmatch(name)
-    if m is None:
-        return None
-    try:
-        return m["variant"], float(m["lra"]), float(m["lrc"]) if m["lrc"] else None
-    except ValueError:
-        return None
-
-
-def design_of(names: list[str]) -> str | None:
-    """'lr', 'readings' or None (a plain ablation) from a study's cell names."""
-    if names and all(reading_of(n) for n in names):
-        return "readings"
-    if names and all(lr_of(n) for n in names):
-        return "lr"
-    return None
 
 
 def holm(pvalues: list[float]) -> list[float]:
@@ -70,8 +42,6 @@ def _episodes(num: dict[str, Any], key: str) -> str:
 
 def lr_section(numbers: dict[str, dict[str, Any]], out_dir: Path) -> tuple[list[str], dict[str, Any], str | None]:
     """The lr study's table (variant x rates), its figure and RATE_RULE's choice."""
-    from pgservice.orchestration.fidelity import RATE_RULE, choose_rates
-
     params = {}
     for name in numbers:
         parsed = lr_of(name)
@@ -186,8 +156,6 @@ def _lr_figure(params, numbers, out_dir: Path) -> str | None:
 def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dict[str, Any]]:
     """Each reading's claims (reporting.numbers.claims), Holm-adjusted across the readings,
     and the mean validation return against the report's."""
-    from pgservice.orchestration.fidelity import READINGS
-
     by_reading: dict[str, dict[str, dict[str, Any]]] = {}
     for name, num in numbers.items():
         parsed = reading_of(name)
@@ -283,10 +251,7 @@ def write_fidelity_report(out_dir: Path, stages: dict[str, Any], rates: dict[str
                       "wall_seconds": {**{k: st["wall_seconds"] for k, st in stages.items()}, "all": wall_seconds},
                       "runs": {k: st["run_id"] for k, st in stages.items()}})
     (out_dir / "fidelity.json").write_text(json.dumps(data, indent=2))
-    from mlflow import MlflowClient
-
-    client = MlflowClient(tracking_uri)
+    files = [out_dir / f for f in ("fidelity.md", "fidelity.json", *([figure] if figure else []))]
     for st in stages.values():
-        for f in ("fidelity.md", "fidelity.json", *( [figure] if figure else [])):
-            client.log_artifact(st["run_id"], str(out_dir / f), "fidelity")
+        log_files(tracking_uri, st["run_id"], files, "fidelity")
     return {"dir": str(out_dir), "data": data}

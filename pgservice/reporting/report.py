@@ -19,10 +19,11 @@ from pathlib import Path
 from typing import Any
 
 from pgservice.engine.config import REPORT_ENV
-from pgservice.reporting.fidelity import design_of, lr_section, reading_of, readings_section
+from pgservice.reporting.fidelity import lr_section, readings_section
 from pgservice.reporting.figures import figures, group_label, study_protocol
 from pgservice.reporting.numbers import PAPER_ABLATION, PAPER_SWEEP, claims, compare, finite_or_none, group_numbers
 from pgservice.strict_json import json_safe
+from pgservice.studies import design_of, reading_of
 from pgservice.tracking.schema import Kind, Metric
 from pgservice.tracking.study_runs import load_study, log_report, metric_column
 

@@ -139,3 +139,12 @@ def log_report(tracking_uri: str, parent_run_id: str, directory: Path) -> None:
     from mlflow import MlflowClient
 
     MlflowClient(tracking_uri).log_artifacts(parent_run_id, str(directory), Artifact.REPORT_DIR)
+
+
+def log_files(tracking_uri: str, run_id: str, files: list[Path], artifact_path: str) -> None:
+    """Files logged to a run under artifact_path (the fidelity report on each stage's run)."""
+    from mlflow import MlflowClient
+
+    client = MlflowClient(tracking_uri)
+    for f in files:
+        client.log_artifact(run_id, str(f), artifact_path)

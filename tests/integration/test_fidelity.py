@@ -8,8 +8,8 @@ import pytest
 import yaml
 from mlflow import MlflowClient
 
-from pgservice.orchestration.fidelity import READINGS, choose
 from pgservice.reporting.fidelity import holm
+from pgservice.studies import READINGS, choose
 from tests.conftest import run_cli
 from tests.integration.test_ablation_report import VARIANTS
 

@@ -11,17 +11,20 @@ from pgservice.engine.policy import explore_probabilities, softmax_numpy
 from pgservice.engine.rollout import play
 from pgservice.engine.trainer import Trainer
 from pgservice.orchestration.ablation import load_ablation
-from pgservice.orchestration.fidelity import (
+from pgservice.pipeline import write_plan
+from pgservice.reporting.fidelity import holm
+from pgservice.studies import (
     LR_ACTOR,
     LR_CRITIC,
     READINGS,
     base_rates,
     choose,
+    design_of,
+    lr_of,
     lr_study_plan,
+    reading_of,
     readings_plan,
-    write_plan,
 )
-from pgservice.reporting.fidelity import design_of, holm, lr_of, reading_of
 from pgservice.tracking.study_runs import VARIANT_ORDER
 from tests.conftest import REPO
 

@@ -1,12 +1,15 @@
-"""Running ablation-kind studies (a plan's cells as Tune trials) and issue 14's fidelity pipeline.
+"""Studies end to end: run on Ray Tune (orchestration), then reported (reporting); issue 14's pipeline.
+
+Above orchestration and reporting, beside the cli: the one place that chains a run and its
+report, and a stage's report into the next stage's plan.
 
 `run_plan` is `reproduce-ablation`'s one study: parent run, trials, report. `run_fidelity`
 chains four of them and a sweep in one process (one Ray for all):
 
-1. the learning-rate study (orchestration/fidelity.lr_study_plan);
-2. the rates by fidelity.RATE_RULE, confirmed on `repetitions` fresh seeds (the seeds after
+1. the learning-rate study (studies.lr_study_plan);
+2. the rates by studies.RATE_RULE, confirmed on `repetitions` fresh seeds (the seeds after
    the study's);
-3. the readings (fidelity.READINGS), (b) and greedy at the chosen rates;
+3. the readings (studies.READINGS), (b) and greedy at the chosen rates;
 4. the default actor-critic sweep (tune_configs/actor_critic.yaml: 10 sets x 5, random
    search) at the chosen rates;
 
@@ -20,7 +23,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pgservice.orchestration.ablation import AblationPlan
+import yaml
+
+from pgservice.orchestration.ablation import AblationPlan, load_ablation
 from pgservice.tracking.schema import Kind
 
 
@@ -91,8 +96,8 @@ def run_fidelity(base: AblationPlan, name: str, repetitions: int, seed: int, ove
                  s: StudySettings, console, out_dir: Path, sweep_space: Path,
                  sweep: dict[str, int] | None = None) -> dict[str, Any]:
     """The whole of issue 14 in one process; returns fidelity.json's data."""
-    from pgservice.orchestration.fidelity import cell_params, choose_rates, lr_study_plan, readings_plan, write_plan
     from pgservice.reporting.fidelity import write_fidelity_report
+    from pgservice.studies import cell_params, choose_rates, lr_study_plan, readings_plan
 
     started = time.perf_counter()
     directory = s.storage / name
@@ -125,6 +130,13 @@ def run_fidelity(base: AblationPlan, name: str, repetitions: int, seed: int, ove
                                    experiment=f"{s.experiment}-sweep", seed=seed, **sweep)
     return write_fidelity_report(out_dir, stages, rates, params, wall_seconds=time.perf_counter() - started,
                                  tracking_uri=s.tracking_uri)
+
+
+def write_plan(data: dict[str, Any], path: Path) -> AblationPlan:
+    """A design's plan as YAML at path (the study's trials read it), validated by loading it back."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return load_ablation(path)
 
 
 def _named(plan: AblationPlan, variant: str) -> str | None:

@@ -1,8 +1,8 @@
-"""Issue 14's fidelity study: which reading of the report reproduces its ablation.
+"""Issue 14's study designs, as data: which reading of the report reproduces its ablation.
 
-Three designs over an ablation plan (tune_configs/ablation.yaml's four variants), each one
-ablation study (one Tune trial per cell, `repetitions` repetitions each), its plan written
-out as YAML beside Tune's state so trials and `--resume` read the same cells:
+Designs over an ablation plan (tune_configs/ablation.yaml's four variants; anything with
+`variants`, `fixed`, `repetitions` and `config(name)`), each run as one ablation study (one
+Tune trial per cell, pipeline.py) whose plan is written out beside Tune's state:
 
 - the **learning-rate study** (`--study lr`): every actor-critic variant x LR_CRITIC x
   LR_ACTOR, and REINFORCE x LR_ACTOR (26 cells with the defaults), cells named
@@ -11,19 +11,18 @@ out as YAML beside Tune's state so trials and `--resume` read the same cells:
   before any claim was looked at, cells named `<reading>.<variant>`;
 - `--study fidelity` runs the lr study, picks the rates by RATE_RULE, confirms them on
   fresh seeds, runs the readings with (b) at those rates, and re-runs the default
-  actor-critic sweep at them (orchestration/studies.py drives the stages).
+  actor-critic sweep at them (pipeline.py drives the stages).
+
+Cell names carry the design: `pgservice report` reads it back from them (design_of).
 """
 
 from __future__ import annotations
 
 import math
-from pathlib import Path
+import re
 from typing import Any
 
-import yaml
-
 from pgservice.engine.config import ConfigError, build_config
-from pgservice.orchestration.ablation import AblationPlan, load_ablation
 
 LR_ACTOR = (1e-3, 3e-3)
 LR_CRITIC = (1e-3, 3e-3, 1e-2, 3e-2)
@@ -64,7 +63,7 @@ def _is_reinforce(values: dict[str, Any]) -> bool:
     return values.get("algo", "reinforce") == "reinforce"
 
 
-def lr_study_plan(base: AblationPlan, lr_actor=LR_ACTOR, lr_critic=LR_CRITIC) -> dict[str, Any]:
+def lr_study_plan(base: Any, lr_actor=LR_ACTOR, lr_critic=LR_CRITIC) -> dict[str, Any]:
     """The lr study's plan data: each of base's variants at every rate it has."""
     variants: dict[str, dict[str, Any]] = {}
     for name, values in base.variants.items():
@@ -77,7 +76,7 @@ def lr_study_plan(base: AblationPlan, lr_actor=LR_ACTOR, lr_critic=LR_CRITIC) ->
     return {"repetitions": base.repetitions, "fixed": dict(base.fixed), "variants": variants}
 
 
-def readings_plan(base: AblationPlan, rates: dict[str, dict[str, float]],
+def readings_plan(base: Any, rates: dict[str, dict[str, float]],
                   readings: tuple[str, ...] = tuple(READINGS)) -> dict[str, Any]:
     """The readings' plan data: base's variants under each reading; `rates` {"actor-critic":
     {lr_actor, lr_critic}, "reinforce": {lr_actor}} fills the readings that take the study's."""
@@ -92,13 +91,6 @@ def readings_plan(base: AblationPlan, rates: dict[str, dict[str, float]],
             cell.update(spec.get("reinforce" if reinforce else "critic", {}))
             variants[f"{reading}.{name}"] = cell
     return {"repetitions": base.repetitions, "fixed": dict(base.fixed), "variants": variants}
-
-
-def write_plan(data: dict[str, Any], path: Path) -> AblationPlan:
-    """The plan as YAML at path (the study's trials read it), validated by loading it back."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return load_ablation(path)
 
 
 def choose(cells: list[dict[str, Any]]) -> dict[str, Any] | None:
@@ -130,7 +122,7 @@ def choose_rates(numbers: dict[str, dict[str, Any]], params: dict[str, dict[str,
             "cells": {"ac-full": ac, "reinforce": rf}, "rule": RATE_RULE}
 
 
-def cell_params(plan: AblationPlan) -> dict[str, dict[str, Any]]:
+def cell_params(plan: Any) -> dict[str, dict[str, Any]]:
     """Each cell's variant and rates, from its config."""
     out = {}
     for name in plan.variants:
@@ -139,7 +131,7 @@ def cell_params(plan: AblationPlan) -> dict[str, dict[str, Any]]:
     return out
 
 
-def check_base(base: AblationPlan) -> None:
+def check_base(base: Any) -> None:
     """The fidelity designs need the ablation's variants: an ac-full variant at least."""
     variants = {build_config({**base.fixed, **v}).variant for v in base.variants.values()}
     if "ac-full" not in variants:
@@ -150,7 +142,7 @@ def check_base(base: AblationPlan) -> None:
 STUDIES = ("ablation", "lr", "readings", "fidelity")
 
 
-def base_rates(plan: AblationPlan) -> dict[str, dict[str, float]]:
+def base_rates(plan: Any) -> dict[str, dict[str, float]]:
     """The rates reading (b) takes when no lr study ran: the plan's own ac-full and REINFORCE
     rates (tune_configs/ablation.yaml carries the ones the study chose)."""
     out: dict[str, dict[str, float]] = {"reinforce": {"lr_actor": SPEC_RATES["lr_actor"]}}
@@ -161,3 +153,32 @@ def base_rates(plan: AblationPlan) -> dict[str, dict[str, float]]:
         elif cfg.variant == "reinforce":
             out["reinforce"] = {"lr_actor": cfg.lr_actor}
     return out
+
+
+LR_CELL = re.compile(r"(?P<variant>.+?)\.lra(?P<lra>[0-9.e+-]+?)(?:\.lrc(?P<lrc>[0-9.e+-]+))?")
+
+
+def reading_of(name: str) -> tuple[str, str] | None:
+    """(reading, variant) of a readings cell name, else None."""
+    reading, _, variant = name.partition(".")
+    return (reading, variant) if reading in READINGS and variant else None
+
+
+def lr_of(name: str) -> tuple[str, float, float | None] | None:
+    """(variant, lr_actor, lr_critic or None) of an lr cell name, else None."""
+    m = LR_CELL.fullmatch(name)
+    if m is None:
+        return None
+    try:
+        return m["variant"], float(m["lra"]), float(m["lrc"]) if m["lrc"] else None
+    except ValueError:
+        return None
+
+
+def design_of(names: list[str]) -> str | None:
+    """'lr', 'readings' or None (a plain ablation) from a study's cell names."""
+    if names and all(reading_of(n) for n in names):
+        return "readings"
+    if names and all(lr_of(n) for n in names):
+        return "lr"
+    return None
