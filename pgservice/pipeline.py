@@ -8,7 +8,7 @@ chains four of them and a sweep in one process (one Ray for all):
 
 1. the learning-rate study (studies.lr_study_plan);
 2. the rates by studies.RATE_RULE, confirmed on `repetitions` fresh seeds (the seeds after
-   the study's);
+   the study's) for every variant at them (reading b's cells);
 3. the readings (studies.READINGS), (b) and greedy at the chosen rates;
 4. the default actor-critic sweep (tune_configs/actor_critic.yaml: 10 sets x 5, random
    search) at the chosen rates;
@@ -111,11 +111,8 @@ def run_fidelity(base: AblationPlan, name: str, repetitions: int, seed: int, ove
     console.print(f"rates chosen by the rule: actor-critic {rates['actor-critic']}, reinforce {rates['reinforce']}",
                   soft_wrap=True)
 
-    confirm_cells = {"ac-full": {**base.variants[_named(base, "ac-full")], **rates["actor-critic"]}}
-    if _named(base, "reinforce"):
-        confirm_cells["reinforce"] = {**base.variants[_named(base, "reinforce")], **rates["reinforce"]}
-    confirm_plan = write_plan({"repetitions": repetitions, "fixed": dict(base.fixed), "variants": confirm_cells},
-                              directory / "confirm_plan.yaml")
+    # Every variant at the chosen rates (reading b) on the seeds after the study's.
+    confirm_plan = write_plan(readings_plan(base, rates, ("b",)), directory / "confirm_plan.yaml")
     stages["confirm"] = run_plan(directory / "confirm_plan.yaml", confirm_plan, f"{name}-confirm", repetitions,
                                  seed + repetitions, overrides, s, console, out_dir / "confirm",
                                  experiment=f"{s.experiment}-confirm")
@@ -137,11 +134,3 @@ def write_plan(data: dict[str, Any], path: Path) -> AblationPlan:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return load_ablation(path)
-
-
-def _named(plan: AblationPlan, variant: str) -> str | None:
-    """The plan's name of a variant (ac-full, reinforce), by its config."""
-    for name in plan.variants:
-        if plan.config(name).variant == variant:
-            return name
-    return None

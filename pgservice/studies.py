@@ -113,13 +113,15 @@ def choose_rates(numbers: dict[str, dict[str, Any]], params: dict[str, dict[str,
                  "episodes_mean": num["criterion_episodes"]["mean"]}
                 for name, num in numbers.items() if params[name]["variant"] == variant]
 
-    ac = choose(cells("ac-full"))
-    rf = choose(cells("reinforce"))
+    full, reinforce = cells("ac-full"), cells("reinforce")
+    ac, rf = choose(full), choose(reinforce)
     if ac is None:
         raise ConfigError("--study: the learning-rate study has no ac-full cell to choose rates from")
+    edges = [k for k in ("lr_actor", "lr_critic") if ac[k] in (min(c[k] for c in full), max(c[k] for c in full))]
     return {"actor-critic": {"lr_actor": ac["lr_actor"], "lr_critic": ac["lr_critic"]},
             "reinforce": {"lr_actor": rf["lr_actor"] if rf else SPEC_RATES["lr_actor"]},
-            "cells": {"ac-full": ac, "reinforce": rf}, "rule": RATE_RULE}
+            "cells": {"ac-full": ac, "reinforce": rf}, "rule": RATE_RULE,
+            "on_grid_edge": edges if len({c["lr_actor"] for c in full}) > 1 else edges[1:]}
 
 
 def cell_params(plan: Any) -> dict[str, dict[str, Any]]:

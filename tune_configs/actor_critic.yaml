@@ -1,11 +1,14 @@
 # Actor-critic (report §2.2, Algorithm 2) with bootstrapping and baseline subtraction.
-# Search space: Table 1 on SPEC.md's 5-point grids, plus the depth n.
+# Search space: Table 1 on SPEC.md's 5-point grids, plus the depth n. Learning rates from the
+# fidelity study (issue 14, README "Fidelity"); SPEC.md's 1e-3: tune_configs/actor_critic_spec.yaml.
 algo: actor-critic
 fixed:
   env: CartPole-v1
   budget: 10000
   bootstrap: true
   baseline: true
+  lr_actor: 0.003
+  lr_critic: 0.03
 selected:
   sigma: 0.0449
   gamma: 0.995

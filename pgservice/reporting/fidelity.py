@@ -69,6 +69,9 @@ def lr_section(numbers: dict[str, dict[str, Any]], out_dir: Path) -> tuple[list[
                   f"Chosen: actor-critic lr_actor {rates['actor-critic']['lr_actor']:g}, lr_critic "
                   f"{rates['actor-critic']['lr_critic']:g} (cell {rates['cells']['ac-full']['cell']}); REINFORCE "
                   f"lr_actor {rates['reinforce']['lr_actor']:g}."]
+        if rates["on_grid_edge"]:
+            lines += ["", f"The chosen {' and '.join(rates['on_grid_edge'])} lie on the edge of the study's grid: "
+                          "a wider grid may find faster rates (the rule was fixed on this one)."]
     order_lines, data["orderings"] = _orderings_along_rates(params, numbers)
     lines += [""] + order_lines
     figure = _lr_figure(params, numbers, out_dir)
@@ -102,6 +105,16 @@ def _orderings_along_rates(params, numbers) -> tuple[list[str], list[dict[str, A
         cells = [(f"{by[k]['difference']:+.{0 if 'converges' in k[0] else 1}f} (p {by[k]['p_value']:.2g})"
                   if k in by and "p_value" in by[k] else "-") for k in keys]
         lines.append(f"| {entry['lr_actor']:g} | {entry['lr_critic']:g} | " + " | ".join(cells) + " |")
+    lines += [""]
+    for k in keys:  # the account: in how many rate pairs each ordering holds, and its range
+        found = [c for e in out for c in e["claims"] if (c["claim"], c["a"], c["b"]) == k and "p_value" in c]
+        if not found:
+            continue
+        wanted = [c for c in found if (c["difference"] < 0) == ("converges" in k[0])]
+        significant = [c for c in found if c["p_value"] < 0.05]
+        diffs = [c["difference"] for c in found]
+        lines.append(f"- {short[k]}: in the claimed direction at {len(wanted)} of {len(found)} rate pairs, p < 0.05 "
+                     f"at {len(significant)}; the difference ranges from {min(diffs):+.1f} to {max(diffs):+.1f}.")
     return lines, out
 
 
@@ -226,7 +239,7 @@ def write_fidelity_report(out_dir: Path, stages: dict[str, Any], rates: dict[str
     lr_lines, lr_data, figure = lr_section(stages["lr"]["data"]["variants"], out_dir)
     lines += lr_lines + (["", f"![lr study]({figure})"] if figure else [])
     conf = stages["confirm"]["data"]["variants"]
-    lines += ["", "## The chosen rates on fresh seeds", "",
+    lines += ["", f"## The chosen rates on fresh seeds (every variant at reading (b)'s rates, {len(conf)} cells)", "",
               "| cell | validated | mean validation R | episodes to criterion mean / median / max |", "|---|---|---|---|"]
     for n, num in conf.items():
         mv = num["mean_validation_return"]

@@ -63,18 +63,21 @@ def test_readings_run_at_the_chosen_rates_with_holm_across_readings(fidelity):
     exp = client.get_experiment_by_name("pgservice-fidelity-confirm")
     reps = [r for r in client.search_runs([exp.experiment_id], max_results=100)
             if r.data.tags.get("pgservice.kind") == "repetition"]
-    assert sorted({int(r.data.params["seed"]) for r in reps}) == [8, 9, 10]
+    assert sorted({int(r.data.params["repetition_seed"]) for r in reps}) == [8, 9, 10]
+    assert len(reps) == 4 * 3
 
 
 def test_one_report_names_every_stage_and_its_wall_time(fidelity):
     cwd, data, _ = fidelity
     text = (cwd / "rep" / "fidelity.md").read_text()
     for section in ("## Learning-rate study", "## The chosen rates on fresh seeds", "## Readings",
+                    "### The report's orderings along the learning rates",
                     "### The report's claims under each reading", "### Mean validation return against the report's",
                     "## The default actor-critic sweep at the chosen rates", "## Wall time"):
         assert section in text
     assert set(data["wall_seconds"]) == {"lr", "confirm", "readings", "sweep", "all"}
     assert data["sweep"]["sets"] == 2
+    assert set(data["confirm"]) == {"b.reinforce", "b.ac-baseline", "b.ac-bootstrap", "b.ac-full"}
     client = MlflowClient(f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
     for run_id in data["runs"].values():  # the combined report is on every stage's parent run
         assert {"fidelity/fidelity.md", "fidelity/fidelity.json"} <= {
