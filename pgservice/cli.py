@@ -271,7 +271,15 @@ def reproduce_ablation(
     from pgservice.orchestration.ablation import check_plan_resources, load_ablation
     from pgservice.orchestration.ray_cluster import check_ray_address
     from pgservice.orchestration.spec import sweep_name
-    from pgservice.pipeline import StudySettings, run_fidelity, run_plan, write_plan
+    from pgservice.pipeline import (
+        STAGES,
+        StudySettings,
+        check_fidelity,
+        plan_from_data,
+        run_fidelity,
+        run_plan,
+        write_plan,
+    )
     from pgservice.studies import STUDIES, base_rates, check_base, lr_study_plan, readings_plan
     from pgservice.tracking.store import check_reachable, embedded_root, resolve_tracking_uri
 
@@ -286,14 +294,24 @@ def reproduce_ablation(
         if value < 1:
             _fail(f"{flag}: must be at least 1 (got {value})")
     if study != "ablation":
-        check_base(plan)
+        check_base(plan, study)
+        if reps < 2:
+            _fail(f"--repetitions: --study {study} tests claims over repetitions: at least 2 (got {reps})")
     overrides = {k: v for k, v in {"budget": budget}.items() if v is not None}
     experiment = experiment_name(experiment) if experiment is not None else (
         "pgservice-ablation" if study == "ablation" else f"pgservice-{study}")
     if name is not None:
         sweep_name(name, "--name")
-    at_once = None if address else min(max_concurrent or machine_cpus(), len(plan.variants))
-    check_plan_resources(plan, {**overrides, "repetitions": reps, "seed": seed}, at_once)  # envs, memory
+
+    def at_once(cells: int) -> int | None:  # trials side by side on a local Ray (one CPU each)
+        return None if address else min(max_concurrent or machine_cpus(), cells)
+
+    check_plan_resources(plan, {**overrides, "repetitions": reps, "seed": seed}, at_once(len(plan.variants)))
+    sweep = {"num_samples": sweep_samples, "repetitions": sweep_repetitions}
+    if study == "fidelity":  # every stage's cells, seeds and sweep, before anything runs
+        check_fidelity(plan, reps, seed, overrides, at_once, config_file("actor_critic.yaml"), sweep)
+        for stage in STAGES:
+            experiment_name(f"{experiment}-{stage}")
     uri = resolve_tracking_uri(tracking_uri)
     check_reachable(uri)
     check_ray_address(address)
@@ -302,16 +320,17 @@ def reproduce_ablation(
     writable_dir(storage, "--storage")
     writable_dir(out_dir, "--output-dir")
     ablation_name = name or f"{study}-{datetime.datetime.now():%Y%m%d-%H%M%S}"
-    if (storage / ablation_name).exists():
-        _fail(f"--name: {ablation_name!r} exists in {storage}")
+    for taken in [ablation_name] + ([f"{ablation_name}-{stage}" for stage in STAGES] if study == "fidelity" else []):
+        sweep_name(taken, "--name")
+        if (storage / taken).exists():
+            _fail(f"--name: {taken!r} exists in {storage}")
     console = _output_console()
     settings = StudySettings(tracking_uri=uri, experiment=experiment, storage=storage, address=address,
                              log_models=log_models, max_concurrent=max_concurrent, progress=progress,
                              command=" ".join(sys.argv))
     if study == "fidelity":
         result = run_fidelity(plan, ablation_name, reps, seed, overrides, settings, console, out_dir,
-                              config_file("actor_critic.yaml"),
-                              sweep={"num_samples": sweep_samples, "repetitions": sweep_repetitions})
+                              config_file("actor_critic.yaml"), sweep=sweep)
         console.print(f"fidelity report written to {result['dir']}/fidelity.md", soft_wrap=True)
         for line in claim_verdicts(result["data"]["readings"]["claims"]):
             console.print(line, soft_wrap=True)
@@ -321,9 +340,10 @@ def reproduce_ablation(
         plan_file = Path(file)
     else:
         data = lr_study_plan(plan) if study == "lr" else readings_plan(plan, base_rates(plan))
+        cells = plan_from_data(data, f"{file} ({study} study)")  # checked before anything is written
+        check_plan_resources(cells, {**overrides, "repetitions": reps, "seed": seed}, at_once(len(cells.variants)))
         plan_file = storage / ablation_name / "plan.yaml"
         plan = write_plan(data, plan_file)
-        check_plan_resources(plan, {**overrides, "repetitions": reps, "seed": seed}, at_once)
     result = run_plan(plan_file, plan, ablation_name, reps, seed, overrides, settings, console, out_dir)
     _print_report(console, result)
     _next_steps(console, uri, result["run_id"], "ablation")

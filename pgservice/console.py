@@ -44,4 +44,5 @@ def claim_verdicts(claims: list[dict]) -> list[str]:
     """A readings study's claims, one line each: under which readings each is supported (Holm)."""
     return [f"- {c['claim']} ({c['a']} vs {c['b']}): "
             + (f"supported under ({'), ('.join(c['supported_under'])})" if c["supported_under"]
-               else "not supported under any reading") for c in claims]
+               else "not supported under any reading" if c.get("tested", True)
+               else "not tested (fewer than 2 values)") for c in claims]

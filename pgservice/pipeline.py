@@ -4,16 +4,18 @@ Above orchestration and reporting, beside the cli: the one place that chains a r
 report, and a stage's report into the next stage's plan.
 
 `run_plan` is `reproduce-ablation`'s one study: parent run, trials, report. `run_fidelity`
-chains four of them and a sweep in one process (one Ray for all):
+chains two of them and a sweep in one process (one Ray for all):
 
-1. the learning-rate study (studies.lr_study_plan);
-2. the rates by studies.RATE_RULE, confirmed on `repetitions` fresh seeds (the seeds after
-   the study's) for every variant at them (reading b's cells);
-3. the readings (studies.READINGS), (b) and greedy at the chosen rates;
+1. the learning-rate study (studies.lr_study_plan) on seeds seed .. seed+repetitions-1;
+2. the rates by studies.RATE_RULE;
+3. the readings (studies.READINGS), (b) and greedy at the chosen rates, on the next
+   `repetitions` seeds: fresh ones, so no reading is tested on the seeds that chose the rates,
+   and reading (b)'s cells are the choice confirmed on fresh seeds;
 4. the default actor-critic sweep (tune_configs/actor_critic.yaml: 10 sets x 5, random
    search) at the chosen rates;
 
 then writes fidelity.md / fidelity.json (reporting/fidelity.py) and logs them to each stage.
+`check_fidelity` checks every stage's plan before anything runs.
 """
 
 from __future__ import annotations
@@ -54,6 +56,7 @@ def run_plan(plan_file: Path, plan: AblationPlan, name: str, repetitions: int, s
                   num_samples=1, seed=seed, repetitions=repetitions, overrides=overrides,
                   tracking_uri=s.tracking_uri, experiment=experiment, storage=str(s.storage),
                   log_models=s.log_models, max_concurrent=s.max_concurrent, command=s.command, study=Kind.ABLATION)
+    out_dir.mkdir(parents=True, exist_ok=True)  # before the parent run exists: nothing left RUNNING
     spec = open_study(fields, plan.variants, plan.fixed, s.address)
     console.print(f"ablation {spec.name!r}: {len(plan.variants)} cells x {repetitions} repetitions, "
                   f"MLflow run {spec.sweep_run_id} at {s.tracking_uri}", soft_wrap=True)
@@ -66,7 +69,6 @@ def _run_and_report(spec, s: StudySettings, console, output: Path) -> dict[str, 
     from pgservice.reporting.report import build_report
 
     started = time.perf_counter()
-    output.parent.mkdir(parents=True, exist_ok=True)
     run_sweep(spec, address=s.address, resume=False, progress=s.progress, console=console, output=output)
     result = build_report(s.tracking_uri, spec.experiment, output.parent, run_id=spec.sweep_run_id)
     result["run_id"] = spec.sweep_run_id
@@ -86,10 +88,39 @@ def run_sweep_at(space_file: Path, algo: str, name: str, overrides: dict[str, An
                   num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
                   tracking_uri=s.tracking_uri, experiment=experiment, storage=str(s.storage),
                   log_models=s.log_models, max_concurrent=s.max_concurrent, command=s.command)
+    out_dir.mkdir(parents=True, exist_ok=True)
     spec = open_study(fields, sp.describe(), sp.fixed, s.address)
     console.print(f"sweep {spec.name!r}: {num_samples} sets x {repetitions} repetitions at {overrides}, "
                   f"MLflow run {spec.sweep_run_id}", soft_wrap=True)
     return _run_and_report(spec, s, console, out_dir / "sweep_trials.json")
+
+
+STAGES = ("lr", "readings", "sweep")  # --study fidelity's studies: <name>-<stage> in <experiment>-<stage>
+
+
+def fidelity_stages(base: AblationPlan, rates: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The lr and readings stages' plan data (the readings at `rates`)."""
+    from pgservice.studies import lr_study_plan, readings_plan
+
+    return {"lr": lr_study_plan(base), "readings": readings_plan(base, rates)}
+
+
+def check_fidelity(base: AblationPlan, repetitions: int, seed: int, overrides: dict[str, Any], at_once,
+                   sweep_space: Path, sweep: dict[str, int]) -> None:
+    """Before anything runs: every stage's cells valid (names, configs, seeds) and fitting this
+    machine (at_once(n): trials side by side for n cells, None on a cluster), the sweep's too."""
+    from pgservice.orchestration.ablation import check_plan_resources
+    from pgservice.orchestration.space import check_space_resources, load_space
+    from pgservice.studies import base_rates
+
+    plans = fidelity_stages(base, base_rates(base))
+    for stage, stage_seed in (("lr", seed), ("readings", seed + repetitions)):
+        plan = plan_from_data(plans[stage], f"{base.source} ({stage} stage)")
+        check_plan_resources(plan, {**overrides, "repetitions": repetitions, "seed": stage_seed},
+                             at_once(len(plan.variants)))
+    sp = load_space(sweep_space, "actor-critic")
+    check_space_resources(sp, {**overrides, **base_rates(base)["actor-critic"], "repetitions": sweep["repetitions"],
+                               "seed": seed}, at_once(sweep["num_samples"]))
 
 
 def run_fidelity(base: AblationPlan, name: str, repetitions: int, seed: int, overrides: dict[str, Any],
@@ -106,31 +137,43 @@ def run_fidelity(base: AblationPlan, name: str, repetitions: int, seed: int, ove
     lr_plan = write_plan(lr_study_plan(base), directory / "lr_plan.yaml")
     stages["lr"] = run_plan(directory / "lr_plan.yaml", lr_plan, f"{name}-lr", repetitions, seed, overrides, s,
                             console, out_dir / "lr", experiment=f"{s.experiment}-lr")
-    params = cell_params(lr_plan)
-    rates = choose_rates(stages["lr"]["data"]["variants"], params)
+    rates = choose_rates(stages["lr"]["data"]["variants"], cell_params(lr_plan))
     console.print(f"rates chosen by the rule: actor-critic {rates['actor-critic']}, reinforce {rates['reinforce']}",
                   soft_wrap=True)
 
-    # Every variant at the chosen rates (reading b) on the seeds after the study's.
-    confirm_plan = write_plan(readings_plan(base, rates, ("b",)), directory / "confirm_plan.yaml")
-    stages["confirm"] = run_plan(directory / "confirm_plan.yaml", confirm_plan, f"{name}-confirm", repetitions,
-                                 seed + repetitions, overrides, s, console, out_dir / "confirm",
-                                 experiment=f"{s.experiment}-confirm")
-
     readings = write_plan(readings_plan(base, rates), directory / "readings_plan.yaml")
-    stages["readings"] = run_plan(directory / "readings_plan.yaml", readings, f"{name}-readings", repetitions, seed,
-                                  overrides, s, console, out_dir / "readings", experiment=f"{s.experiment}-readings")
+    stages["readings"] = run_plan(directory / "readings_plan.yaml", readings, f"{name}-readings", repetitions,
+                                  seed + repetitions, overrides, s, console, out_dir / "readings",
+                                  experiment=f"{s.experiment}-readings")
 
     sweep = sweep or {}
     stages["sweep"] = run_sweep_at(sweep_space, "actor-critic", f"{name}-sweep",
                                    {**overrides, **rates["actor-critic"]}, s, console, out_dir / "sweep",
                                    experiment=f"{s.experiment}-sweep", seed=seed, **sweep)
-    return write_fidelity_report(out_dir, stages, rates, params, wall_seconds=time.perf_counter() - started,
-                                 tracking_uri=s.tracking_uri)
+    return write_fidelity_report(out_dir, stages, rates, wall_seconds=time.perf_counter() - started,
+                                 tracking_uri=s.tracking_uri, seeds={"lr": seed, "readings": seed + repetitions,
+                                                                     "repetitions": repetitions})
+
+
+def plan_from_data(data: dict[str, Any], source: str) -> AblationPlan:
+    """A design's plan, every cell name and config checked (ConfigError, one line), not written."""
+    from pgservice.engine.config import ConfigError
+    from pgservice.orchestration.ablation import VARIANT_NAME
+
+    plan = AblationPlan(int(data["repetitions"]), dict(data["fixed"]), {}, source)
+    for cell, values in data["variants"].items():
+        if not VARIANT_NAME.fullmatch(cell):
+            raise ConfigError(f"{source}: the cell name {cell!r} is not a variant name (letters, digits, '.', '_', "
+                              f"'-', at most 64 characters; it has {len(cell)}): shorten the plan's variant names")
+        plan.variants[cell] = dict(values)
+        plan.config(cell)
+    return plan
 
 
 def write_plan(data: dict[str, Any], path: Path) -> AblationPlan:
-    """A design's plan as YAML at path (the study's trials read it), validated by loading it back."""
+    """A design's plan as YAML at path (the study's trials read it): checked first, then
+    written, then loaded back (what the trials will read)."""
+    plan_from_data(data, str(path))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return load_ablation(path)

@@ -22,7 +22,9 @@ import math
 import re
 from typing import Any
 
-from pgservice.engine.config import ConfigError, build_config
+from pgservice.engine.config import REPORT_ENV, ConfigError
+
+VARIANTS = ("reinforce", "ac-baseline", "ac-bootstrap", "ac-full")  # SPEC.md's names: the cells' variant parts
 
 LR_ACTOR = (1e-3, 3e-3)
 LR_CRITIC = (1e-3, 3e-3, 1e-2, 3e-2)
@@ -43,7 +45,9 @@ READINGS: dict[str, dict[str, Any]] = {
     "greedy": {"words": "(b) validated with greedy actions (the most probable action)",
                "all": {**SPEC_RATES, "validation_policy": "greedy"}, "rates": "study"},
 }
-FIXED_READINGS = ("a", "b", "c")  # the three of the issue; "greedy" answers the mean-validation question only
+# The three of the issue: the family of Holm's correction. "greedy" answers the mean-validation
+# question; its p-values are shown uncorrected, outside the family.
+FIXED_READINGS = ("a", "b", "c")
 
 RATE_RULE = ("the actor-critic rates (lr_actor, lr_critic) are those of the ac-full cell with the smallest mean "
              "episodes to the criterion among the ac-full cells that validate every repetition; REINFORCE's "
@@ -96,7 +100,7 @@ def readings_plan(base: Any, rates: dict[str, dict[str, float]],
 def choose(cells: list[dict[str, Any]]) -> dict[str, Any] | None:
     """RATE_RULE over cells [{lr_actor, lr_critic, validated, repetitions, episodes_mean}]."""
     def key(c: dict[str, Any]):
-        full = c["validated"] == c["repetitions"]
+        full = c["repetitions"] > 0 and c["validated"] == c["repetitions"]  # a cell with no repetition is not
         episodes = c["episodes_mean"] if c["episodes_mean"] is not None else math.inf
         return (not full, -c["validated"], episodes, c["lr_actor"], c.get("lr_critic") or 0.0)
 
@@ -117,11 +121,20 @@ def choose_rates(numbers: dict[str, dict[str, Any]], params: dict[str, dict[str,
     ac, rf = choose(full), choose(reinforce)
     if ac is None:
         raise ConfigError("--study: the learning-rate study has no ac-full cell to choose rates from")
-    edges = [k for k in ("lr_actor", "lr_critic") if ac[k] in (min(c[k] for c in full), max(c[k] for c in full))]
+    edges = {f"ac-full {k}": _edge(ac[k], [c[k] for c in full]) for k in ("lr_actor", "lr_critic")}
+    if rf is not None:
+        edges["reinforce lr_actor"] = _edge(rf["lr_actor"], [c["lr_actor"] for c in reinforce])
     return {"actor-critic": {"lr_actor": ac["lr_actor"], "lr_critic": ac["lr_critic"]},
             "reinforce": {"lr_actor": rf["lr_actor"] if rf else SPEC_RATES["lr_actor"]},
             "cells": {"ac-full": ac, "reinforce": rf}, "rule": RATE_RULE,
-            "on_grid_edge": edges if len({c["lr_actor"] for c in full}) > 1 else edges[1:]}
+            "on_grid_edge": {k: v for k, v in edges.items() if v}}
+
+
+def _edge(value: float, grid: list[float]) -> str | None:
+    """'upper' or 'lower' where value is the grid's largest or smallest of several values."""
+    if len(set(grid)) < 2:
+        return None
+    return "upper" if value == max(grid) else "lower" if value == min(grid) else None
 
 
 def cell_params(plan: Any) -> dict[str, dict[str, Any]]:
@@ -133,12 +146,21 @@ def cell_params(plan: Any) -> dict[str, dict[str, Any]]:
     return out
 
 
-def check_base(base: Any) -> None:
-    """The fidelity designs need the ablation's variants: an ac-full variant at least."""
-    variants = {build_config({**base.fixed, **v}).variant for v in base.variants.values()}
-    if "ac-full" not in variants:
-        raise ConfigError(f"{base.source}: --study needs an ac-full variant (bootstrap and baseline) to choose "
-                          "the actor-critic rates by")
+def check_base(base: Any, study: str) -> None:
+    """The fidelity designs test the report's claims on its CartPole-v1 ablation: the plan's
+    variants carry SPEC.md's names (their configs agree), ac-full among them (its cells choose
+    the rates), on CartPole-v1 (the claims and the sweep are the report's)."""
+    for name in base.variants:
+        cfg = base.config(name)
+        if name not in VARIANTS or cfg.variant != name:
+            raise ConfigError(f"{base.source}: --study {study}: variants.{name} must be named by what it is, one of "
+                              f"{', '.join(VARIANTS)} (its config is {cfg.variant})")
+        if cfg.env != REPORT_ENV:
+            raise ConfigError(f"{base.source}: --study {study}: variants.{name} trains on {cfg.env}; the report's "
+                              f"claims, readings and sweep are on {REPORT_ENV}")
+    if "ac-full" not in base.variants:
+        raise ConfigError(f"{base.source}: --study {study} needs an ac-full variant (bootstrap and baseline) to "
+                          "choose the actor-critic rates by")
 
 
 STUDIES = ("ablation", "lr", "readings", "fidelity")
@@ -163,13 +185,13 @@ LR_CELL = re.compile(r"(?P<variant>.+?)\.lra(?P<lra>[0-9.e+-]+?)(?:\.lrc(?P<lrc>
 def reading_of(name: str) -> tuple[str, str] | None:
     """(reading, variant) of a readings cell name, else None."""
     reading, _, variant = name.partition(".")
-    return (reading, variant) if reading in READINGS and variant else None
+    return (reading, variant) if reading in READINGS and variant in VARIANTS else None
 
 
 def lr_of(name: str) -> tuple[str, float, float | None] | None:
     """(variant, lr_actor, lr_critic or None) of an lr cell name, else None."""
     m = LR_CELL.fullmatch(name)
-    if m is None:
+    if m is None or m["variant"] not in VARIANTS:
         return None
     try:
         return m["variant"], float(m["lra"]), float(m["lrc"]) if m["lrc"] else None

@@ -17,10 +17,8 @@ import numpy as np
 
 from pgservice.reporting.numbers import PAPER_ABLATION, PAPER_SWEEP, claims
 from pgservice.strict_json import json_safe
-from pgservice.studies import RATE_RULE, READINGS, choose_rates, lr_of, reading_of
+from pgservice.studies import FIXED_READINGS, RATE_RULE, READINGS, VARIANTS, choose_rates, lr_of, reading_of
 from pgservice.tracking.study_runs import log_files
-
-VARIANTS = ("reinforce", "ac-baseline", "ac-bootstrap", "ac-full")
 
 
 def holm(pvalues: list[float]) -> list[float]:
@@ -70,8 +68,9 @@ def lr_section(numbers: dict[str, dict[str, Any]], out_dir: Path) -> tuple[list[
                   f"{rates['actor-critic']['lr_critic']:g} (cell {rates['cells']['ac-full']['cell']}); REINFORCE "
                   f"lr_actor {rates['reinforce']['lr_actor']:g}."]
         if rates["on_grid_edge"]:
-            lines += ["", f"The chosen {' and '.join(rates['on_grid_edge'])} lie on the edge of the study's grid: "
-                          "a wider grid may find faster rates (the rule was fixed on this one)."]
+            edges = ", ".join(f"{k} on the {v} edge" for k, v in rates["on_grid_edge"].items())
+            lines += ["", f"On the edge of the study's grid: {edges}. Rates beyond it may be faster (the rule "
+                          "was fixed on this grid)."]
     order_lines, data["orderings"] = _orderings_along_rates(params, numbers)
     lines += [""] + order_lines
     figure = _lr_figure(params, numbers, out_dir)
@@ -138,6 +137,9 @@ def _lr_figure(params, numbers, out_dir: Path) -> str | None:
             styles[(variant, lra)] = style
             label = f"{variant}, lr_actor {lra:g}"
             if variant == "reinforce":
+                num = numbers[cells[0]]
+                if num["validated"] < num["repetitions"]:
+                    label += f" ({num['validated']}/{num['repetitions']})"
                 y = numbers[cells[0]]["criterion_episodes"]["mean"]
                 if y is not None:
                     axes[0].axhline(y, color=style["color"], ls=style["ls"], lw=1, label=label)
@@ -150,7 +152,7 @@ def _lr_figure(params, numbers, out_dir: Path) -> str | None:
             v = [numbers[n]["validated"] for n in cells]
             axes[1].plot(x, [numbers[n]["criterion_episodes"]["median"] or np.nan for n in cells], label=label, **style)
             for xi, yi, vi, n in zip(x, y, v, cells):
-                if vi < numbers[n]["repetitions"]:
+                if vi < numbers[n]["repetitions"] and np.isfinite(yi):
                     axes[0].annotate(f"{vi}/{numbers[n]['repetitions']}", (xi, yi), fontsize=7)
     critic_rates = [p["lr_critic"] for p in params.values() if p["lr_critic"]] or [1e-3, 1e-2]
     for ax, what in zip(axes, ("mean", "median")):
@@ -175,17 +177,22 @@ def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dic
         if parsed:
             by_reading.setdefault(parsed[0], {})[parsed[1]] = num
     tested = {r: claims(nums) for r, nums in by_reading.items()}
+    family = [r for r in by_reading if r in FIXED_READINGS]  # Holm's family; the others shown uncorrected
     keys = sorted({(c["claim"], c["a"], c["b"]) for cs in tested.values() for c in cs},
                   key=lambda k: [(c["claim"], c["a"], c["b"]) for cs in tested.values() for c in cs].index(k))
     lines = ["## Readings", ""] + [f"- **({r})** {READINGS[r]['words']}." for r in by_reading] + [""]
     header = "| claim | " + " | ".join(f"({r}) diff, p, Holm p" for r in by_reading) + " | verdict |"
+    outside = [r for r in by_reading if r not in family]
     lines += ["### The report's claims under each reading", "",
-              "One-sided Mann-Whitney U per reading; Holm's correction across the readings, per claim; "
-              "supported where the Holm-adjusted p < 0.05.", "", header, "|" + "---|" * (len(by_reading) + 2)]
+              f"One-sided Mann-Whitney U per reading; Holm's correction across the readings "
+              f"({', '.join(f'({r})' for r in family)}), per claim; supported where the Holm-adjusted p < 0.05"
+              + (f". ({'), ('.join(outside)}) is outside the family: its p uncorrected, no verdict." if outside else ".")
+              + " Difference: episodes to the criterion, or final validation return.", "", header,
+              "|" + "---|" * (len(by_reading) + 2)]
     results = []
     for key in keys:
         per = {r: next((c for c in cs if (c["claim"], c["a"], c["b"]) == key), None) for r, cs in tested.items()}
-        ps = {r: c["p_value"] for r, c in per.items() if c and "p_value" in c}
+        ps = {r: c["p_value"] for r, c in per.items() if c and "p_value" in c and r in family}
         adjusted = dict(zip(ps, holm(list(ps.values()))))
         cells, where = [], []
         for r in by_reading:
@@ -193,14 +200,19 @@ def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dic
             if c is None or "p_value" not in c:
                 cells.append("not tested")
                 continue
+            if r not in adjusted:
+                cells.append(f"{c['difference']:+.1f}, {c['p_value']:.3g}, -")
+                continue
             c["holm_p"] = adjusted[r]
             c["supported_holm"] = adjusted[r] < 0.05
             if c["supported_holm"]:
                 where.append(r)
             cells.append(f"{c['difference']:+.1f}, {c['p_value']:.3g}, {adjusted[r]:.3g}")
-        verdict = f"supported under ({'), ('.join(where)})" if where else "not supported under any reading"
+        verdict = (f"supported under ({'), ('.join(where)})" if where else
+                   "not supported under any reading" if adjusted else "not tested (fewer than 2 values)")
         lines.append(f"| {key[0]} ({key[1]} vs {key[2]}) | " + " | ".join(cells) + f" | {verdict} |")
-        results.append({"claim": key[0], "a": key[1], "b": key[2], "per_reading": per, "supported_under": where})
+        results.append({"claim": key[0], "a": key[1], "b": key[2], "per_reading": per, "supported_under": where,
+                        "tested": bool(adjusted), "holm_family": family})
     lines += ["", "### Mean validation return against the report's", "",
               "| reading | " + " | ".join(v for v in VARIANTS if PAPER_ABLATION[v]["mean_validation_return"]) +
               " | mean gap |", "|---|" + "---|" * 4]
@@ -231,34 +243,38 @@ def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dic
                    "by_reading": by_reading}
 
 
-def write_fidelity_report(out_dir: Path, stages: dict[str, Any], rates: dict[str, Any], params, wall_seconds: float,
-                          tracking_uri: str) -> dict[str, Any]:
+def write_fidelity_report(out_dir: Path, stages: dict[str, Any], rates: dict[str, Any], wall_seconds: float,
+                          tracking_uri: str, seeds: dict[str, int]) -> dict[str, Any]:
     """fidelity.md and fidelity.json from the pipeline's stages, logged to each stage's parent run."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    lines = ["# pgservice fidelity study (issue 14)", ""]
+    lines = ["# pgservice fidelity study (issue 14)", "",
+             f"Seeds: the learning-rate study {seeds['lr']}..{seeds['lr'] + seeds['repetitions'] - 1}; the readings "
+             f"(and so the chosen rates' confirmation, reading (b)) on fresh seeds {seeds['readings']}.."
+             f"{seeds['readings'] + seeds['repetitions'] - 1}.", ""]
     lr_lines, lr_data, figure = lr_section(stages["lr"]["data"]["variants"], out_dir)
     lines += lr_lines + (["", f"![lr study]({figure})"] if figure else [])
-    conf = stages["confirm"]["data"]["variants"]
-    lines += ["", f"## The chosen rates on fresh seeds (every variant at reading (b)'s rates, {len(conf)} cells)", "",
+    readings = stages["readings"]["data"]["variants"]
+    conf = {n: num for n, num in readings.items() if n.startswith("b.")}
+    lines += ["", "## The chosen rates on fresh seeds (reading (b): every variant at them)", "",
               "| cell | validated | mean validation R | episodes to criterion mean / median / max |", "|---|---|---|---|"]
     for n, num in conf.items():
         mv = num["mean_validation_return"]
         lines.append(f"| {n} | {num['validated']}/{num['repetitions']} | {'-' if mv is None else format(mv, '.2f')} | "
                      f"{_episodes(num, 'mean')} / {_episodes(num, 'median')} / {_episodes(num, 'max')} |")
-    read_lines, read_data = readings_section(stages["readings"]["data"]["variants"])
+    read_lines, read_data = readings_section(readings)
     lines += [""] + read_lines
     sweep = stages["sweep"]["data"]
     paper = PAPER_SWEEP["actor-critic"]
     lines += ["", "## The default actor-critic sweep at the chosen rates", "",
               f"Sets that validated every repetition: {sweep.get('sets_fully_validated')} of {len(sweep.get('sets', []))}"
-              f" (the report: {paper['sets_validated_5_of_5']} of {paper['sets']}); its report: "
-              f"{stages['sweep']['dir']}/report.md."]
+              f" (the report: {paper['sets_validated_5_of_5']} of {paper['sets']}); the sweep's own report is in "
+              f"{Path(stages['sweep']['dir']).name}/report.md."]
     lines += ["", "## Wall time", "", "| stage | wall s | MLflow run |", "|---|---|---|"]
     for key, st in stages.items():
         lines.append(f"| {key} | {st['wall_seconds']:.0f} | {st['run_id']} |")
     lines.append(f"| all | {wall_seconds:.0f} | |")
     (out_dir / "fidelity.md").write_text("\n".join(lines) + "\n")
-    data = json_safe({"rates": rates, "lr": lr_data, "confirm": conf, "readings": read_data,
+    data = json_safe({"rates": rates, "seeds": seeds, "lr": lr_data, "confirm": conf, "readings": read_data,
                       "sweep": {"sets_fully_validated": sweep.get("sets_fully_validated"),
                                 "sets": len(sweep.get("sets", [])), "run_id": stages["sweep"]["run_id"]},
                       "wall_seconds": {**{k: st["wall_seconds"] for k, st in stages.items()}, "all": wall_seconds},

@@ -134,6 +134,8 @@ OTHER = [
     (["reproduce-ablation", "--budget", "10"], "budget"),
     (["reproduce-ablation", "--study", "everything"], "--study"),
     (["reproduce-ablation", "--study", "fidelity", "--sweep-samples", "0"], "--sweep-samples"),
+    (["reproduce-ablation", "--study", "lr", "--repetitions", "1"], "at least 2"),
+    (["reproduce-ablation", "--study", "fidelity", "--seed", "4294967270"], "seed"),
     (["report", "--experiment", "no-such-experiment"], "no-such-experiment"),
     (["report", "--experiment", "populated", "--run-id", "0123456789abcdef"], "0123456789abcdef"),
     (["report", "--experiment", "populated", "--tracking-uri", "http://127.0.0.1:9"], "unreachable"),
@@ -257,7 +259,7 @@ def test_fidelity_study_of_a_plan_without_a_full_actor_critic(home, before, tmp_
     f.write_text("variants: {reinforce: {algo: reinforce}}\n")
     for study in ("lr", "readings", "fidelity"):
         _run_case(home, before, ["reproduce-ablation", "--study", study, "--config", str(f), "--no-progress"],
-                  "--study needs an ac-full variant")
+                  f"--study {study} needs an ac-full variant")
 
 
 def _corrupt_checkpoints(h: Path) -> None:

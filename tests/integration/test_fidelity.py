@@ -53,18 +53,21 @@ def test_readings_run_at_the_chosen_rates_with_holm_across_readings(fidelity):
     assert {k: plan["variants"]["b.ac-full"][k] for k in rates} == rates
     assert plan["variants"]["a.ac-full"]["lr_critic"] == 0.001 and plan["variants"]["c.reinforce"]["sigma"] == 0.6571
     for claim in data["readings"]["claims"]:
-        tested = {r: c for r, c in claim["per_reading"].items() if c and "p_value" in c}
+        assert claim["holm_family"] == ["a", "b", "c"]  # greedy is shown, outside the family
+        tested = {r: c for r, c in claim["per_reading"].items() if c and "p_value" in c and r != "greedy"}
         adjusted = holm([c["p_value"] for c in tested.values()])
         assert [c["holm_p"] for c in tested.values()] == pytest.approx(adjusted)
         assert claim["supported_under"] == [r for r, c in tested.items() if c["holm_p"] < 0.05]
         assert claim["claim"] in stdout
-    # the confirmation ran on the seeds after the study's: 5 + 3 .. 5 + 5
+    # the readings (so the chosen rates' confirmation, reading b) ran on the seeds after the study's
     client = MlflowClient(f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")
-    exp = client.get_experiment_by_name("pgservice-fidelity-confirm")
-    reps = [r for r in client.search_runs([exp.experiment_id], max_results=100)
-            if r.data.tags.get("pgservice.kind") == "repetition"]
-    assert sorted({int(r.data.params["repetition_seed"]) for r in reps}) == [8, 9, 10]
-    assert len(reps) == 4 * 3
+    for experiment, seeds in (("pgservice-fidelity-lr", [5, 6, 7]), ("pgservice-fidelity-readings", [8, 9, 10])):
+        exp = client.get_experiment_by_name(experiment)
+        reps = [r for r in client.search_runs([exp.experiment_id], max_results=1000)
+                if r.data.tags.get("pgservice.kind") == "repetition"]
+        assert sorted({int(r.data.params["repetition_seed"]) for r in reps}) == seeds
+    assert len(reps) == 4 * len(READINGS) * 3
+    assert data["seeds"] == {"lr": 5, "readings": 8, "repetitions": 3}
 
 
 def test_one_report_names_every_stage_and_its_wall_time(fidelity):
@@ -75,7 +78,7 @@ def test_one_report_names_every_stage_and_its_wall_time(fidelity):
                     "### The report's claims under each reading", "### Mean validation return against the report's",
                     "## The default actor-critic sweep at the chosen rates", "## Wall time"):
         assert section in text
-    assert set(data["wall_seconds"]) == {"lr", "confirm", "readings", "sweep", "all"}
+    assert set(data["wall_seconds"]) == {"lr", "readings", "sweep", "all"}
     assert data["sweep"]["sets"] == 2
     assert set(data["confirm"]) == {"b.reinforce", "b.ac-baseline", "b.ac-bootstrap", "b.ac-full"}
     client = MlflowClient(f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}")

@@ -11,14 +11,16 @@ from pgservice.engine.policy import explore_probabilities, softmax_numpy
 from pgservice.engine.rollout import play
 from pgservice.engine.trainer import Trainer
 from pgservice.orchestration.ablation import load_ablation
-from pgservice.pipeline import write_plan
+from pgservice.pipeline import plan_from_data, write_plan
 from pgservice.reporting.fidelity import holm
 from pgservice.studies import (
     LR_ACTOR,
     LR_CRITIC,
     READINGS,
     base_rates,
+    check_base,
     choose,
+    choose_rates,
     design_of,
     lr_of,
     lr_study_plan,
@@ -144,3 +146,49 @@ def test_names_that_are_not_cells_are_a_plain_ablation():
     assert design_of(list(VARIANT_ORDER)) is None
     assert design_of(["a.ac-full", "reinforce"]) is None
     assert lr_of("ac-full") is None and reading_of("zz.ac-full") is None
+
+
+def test_a_cell_without_repetitions_is_never_chosen():
+    cell = lambda a, v, r, e: {"lr_actor": a, "lr_critic": 0.01, "validated": v, "repetitions": r, "episodes_mean": e}  # noqa: E731
+    assert choose([cell(1e-3, 19, 20, 900), cell(3e-3, 0, 0, None)])["lr_actor"] == 1e-3
+
+
+def test_the_choice_names_the_grid_edge_it_sits_on():
+    numbers, params = {}, {}
+    for a, c, e in ((1e-3, 1e-2, 3000), (1e-3, 3e-2, 2000), (1e-3, 3e-3, 2500)):
+        name = f"ac-full.lra{a:g}.lrc{c:g}"
+        numbers[name] = {"validated": 20, "repetitions": 20, "criterion_episodes": {"mean": e}}
+        params[name] = {"variant": "ac-full", "lr_actor": a, "lr_critic": c}
+    rates = choose_rates(numbers, params)
+    assert rates["actor-critic"] == {"lr_actor": 1e-3, "lr_critic": 3e-2}
+    assert rates["on_grid_edge"] == {"ac-full lr_critic": "upper"}  # one lr_actor: no edge to be on
+
+
+def test_fidelity_studies_need_the_reports_variants_on_cartpole(tmp_path):
+    base = load_ablation(REPO / "tune_configs" / "ablation.yaml")
+    check_base(base, "lr")
+    renamed = tmp_path / "renamed.yaml"
+    renamed.write_text("variants: {full: {algo: actor-critic}}\n")
+    with pytest.raises(ConfigError, match="variants.full must be named by what it is"):
+        check_base(load_ablation(renamed), "lr")
+    mislabelled = tmp_path / "mislabelled.yaml"
+    mislabelled.write_text("variants: {ac-full: {algo: actor-critic, bootstrap: false}}\n")
+    with pytest.raises(ConfigError, match="its config is ac-baseline"):
+        check_base(load_ablation(mislabelled), "readings")
+    elsewhere = tmp_path / "acrobot.yaml"
+    elsewhere.write_text("fixed: {env: Acrobot-v1}\nvariants: {ac-full: {algo: actor-critic}}\n")
+    with pytest.raises(ConfigError, match="trains on Acrobot-v1"):
+        check_base(load_ablation(elsewhere), "fidelity")
+
+
+def test_a_cell_name_too_long_is_refused_before_anything_is_written(tmp_path):
+    data = {"repetitions": 2, "fixed": {}, "variants": {"ac-full." + "x" * 60: {"algo": "actor-critic"}}}
+    with pytest.raises(ConfigError, match="at most 64 characters; it has 68"):
+        write_plan(data, tmp_path / "sub" / "plan.yaml")
+    assert not (tmp_path / "sub").exists()
+    assert plan_from_data({**data, "variants": {"ac-full": {"algo": "actor-critic"}}}, "x").variants
+
+
+def test_only_the_reports_variant_names_make_a_design():
+    assert design_of(["a.small", "b.large"]) is None and design_of(["c.sigma-0.03"]) is None
+    assert lr_of("custom.lra0.001") is None
