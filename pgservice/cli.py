@@ -274,8 +274,8 @@ def reproduce_ablation(
     from pgservice.pipeline import (
         STAGES,
         StudySettings,
+        check_cells,
         check_fidelity,
-        plan_from_data,
         run_fidelity,
         run_plan,
         write_plan,
@@ -340,8 +340,7 @@ def reproduce_ablation(
         plan_file = Path(file)
     else:
         data = lr_study_plan(plan) if study == "lr" else readings_plan(plan, base_rates(plan))
-        cells = plan_from_data(data, f"{file} ({study} study)")  # checked before anything is written
-        check_plan_resources(cells, {**overrides, "repetitions": reps, "seed": seed}, at_once(len(cells.variants)))
+        check_cells(data, f"{file} ({study} study)", overrides, reps, seed, at_once)  # before anything is written
         plan_file = storage / ablation_name / "plan.yaml"
         plan = write_plan(data, plan_file)
     result = run_plan(plan_file, plan, ablation_name, reps, seed, overrides, settings, console, out_dir)

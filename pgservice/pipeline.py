@@ -44,6 +44,11 @@ class StudySettings:
     progress: bool
     command: str
 
+    def study_fields(self, experiment: str) -> dict[str, Any]:
+        """SweepSpec's fields these settings give every study."""
+        return dict(tracking_uri=self.tracking_uri, experiment=experiment, storage=str(self.storage),
+                    log_models=self.log_models, max_concurrent=self.max_concurrent, command=self.command)
+
 
 def run_plan(plan_file: Path, plan: AblationPlan, name: str, repetitions: int, seed: int,
              overrides: dict[str, Any], s: StudySettings, console, out_dir: Path,
@@ -53,9 +58,8 @@ def run_plan(plan_file: Path, plan: AblationPlan, name: str, repetitions: int, s
 
     experiment = experiment or s.experiment
     fields = dict(name=name, algo="ablation", space_file=str(Path(plan_file).resolve()), search="random",
-                  num_samples=1, seed=seed, repetitions=repetitions, overrides=overrides,
-                  tracking_uri=s.tracking_uri, experiment=experiment, storage=str(s.storage),
-                  log_models=s.log_models, max_concurrent=s.max_concurrent, command=s.command, study=Kind.ABLATION)
+                  num_samples=1, seed=seed, repetitions=repetitions, overrides=overrides, study=Kind.ABLATION,
+                  **s.study_fields(experiment))
     out_dir.mkdir(parents=True, exist_ok=True)  # before the parent run exists: nothing left RUNNING
     spec = open_study(fields, plan.variants, plan.fixed, s.address)
     console.print(f"ablation {spec.name!r}: {len(plan.variants)} cells x {repetitions} repetitions, "
@@ -86,8 +90,7 @@ def run_sweep_at(space_file: Path, algo: str, name: str, overrides: dict[str, An
     sp = load_space(space_file, algo)
     fields = dict(name=name, algo=algo, space_file=str(Path(space_file).resolve()), search="random",
                   num_samples=num_samples, seed=seed, repetitions=repetitions, overrides=overrides,
-                  tracking_uri=s.tracking_uri, experiment=experiment, storage=str(s.storage),
-                  log_models=s.log_models, max_concurrent=s.max_concurrent, command=s.command)
+                  **s.study_fields(experiment))
     out_dir.mkdir(parents=True, exist_ok=True)
     spec = open_study(fields, sp.describe(), sp.fixed, s.address)
     console.print(f"sweep {spec.name!r}: {num_samples} sets x {repetitions} repetitions at {overrides}, "
@@ -98,26 +101,27 @@ def run_sweep_at(space_file: Path, algo: str, name: str, overrides: dict[str, An
 STAGES = ("lr", "readings", "sweep")  # --study fidelity's studies: <name>-<stage> in <experiment>-<stage>
 
 
-def fidelity_stages(base: AblationPlan, rates: dict[str, Any]) -> dict[str, dict[str, Any]]:
-    """The lr and readings stages' plan data (the readings at `rates`)."""
-    from pgservice.studies import lr_study_plan, readings_plan
+def check_cells(data: dict[str, Any], source: str, overrides: dict[str, Any], repetitions: int, seed: int,
+                at_once) -> AblationPlan:
+    """A design's plan checked before anything is written or run: its cells (plan_from_data), their
+    envs and memory (at_once(n): trials side by side for n cells, None on a cluster)."""
+    from pgservice.orchestration.ablation import check_plan_resources
 
-    return {"lr": lr_study_plan(base), "readings": readings_plan(base, rates)}
+    plan = plan_from_data(data, source)
+    check_plan_resources(plan, {**overrides, "repetitions": repetitions, "seed": seed}, at_once(len(plan.variants)))
+    return plan
 
 
 def check_fidelity(base: AblationPlan, repetitions: int, seed: int, overrides: dict[str, Any], at_once,
                    sweep_space: Path, sweep: dict[str, int]) -> None:
-    """Before anything runs: every stage's cells valid (names, configs, seeds) and fitting this
-    machine (at_once(n): trials side by side for n cells, None on a cluster), the sweep's too."""
-    from pgservice.orchestration.ablation import check_plan_resources
+    """Before anything runs: every stage's cells (check_cells, the readings at the plan's own
+    rates and on their fresh seeds), and the sweep's."""
     from pgservice.orchestration.space import check_space_resources, load_space
-    from pgservice.studies import base_rates
+    from pgservice.studies import base_rates, lr_study_plan, readings_plan
 
-    plans = fidelity_stages(base, base_rates(base))
-    for stage, stage_seed in (("lr", seed), ("readings", seed + repetitions)):
-        plan = plan_from_data(plans[stage], f"{base.source} ({stage} stage)")
-        check_plan_resources(plan, {**overrides, "repetitions": repetitions, "seed": stage_seed},
-                             at_once(len(plan.variants)))
+    check_cells(lr_study_plan(base), f"{base.source} (lr stage)", overrides, repetitions, seed, at_once)
+    check_cells(readings_plan(base, base_rates(base)), f"{base.source} (readings stage)", overrides, repetitions,
+                seed + repetitions, at_once)
     sp = load_space(sweep_space, "actor-critic")
     check_space_resources(sp, {**overrides, **base_rates(base)["actor-critic"], "repetitions": sweep["repetitions"],
                                "seed": seed}, at_once(sweep["num_samples"]))

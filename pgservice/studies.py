@@ -22,14 +22,11 @@ import math
 import re
 from typing import Any
 
-from pgservice.engine.config import REPORT_ENV, ConfigError
-
-VARIANTS = ("reinforce", "ac-baseline", "ac-bootstrap", "ac-full")  # SPEC.md's names: the cells' variant parts
+from pgservice.engine.config import REPORT_ENV, VARIANTS, ConfigError
 
 LR_ACTOR = (1e-3, 3e-3)
 LR_CRITIC = (1e-3, 3e-3, 1e-2, 3e-2)
 SPEC_RATES = {"lr_actor": 1e-3, "lr_critic": 1e-3}  # SPEC.md's defaults (the authors' code comments)
-AC_VARIANTS = ("ac-baseline", "ac-bootstrap", "ac-full")
 
 # The readings, fixed up front (issue 14). Each is what is set on top of the plan's variants:
 # `all` for every variant, `critic` for the actor-critic ones, `reinforce` for REINFORCE;

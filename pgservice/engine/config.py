@@ -11,6 +11,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 Algo = Literal["reinforce", "actor-critic"]
 ALGOS: tuple[str, ...] = get_args(Algo)
+# The ablation's variants (SPEC.md's table) in its order: what TrainConfig.variant names.
+VARIANTS = ("reinforce", "ac-baseline", "ac-bootstrap", "ac-full")
 
 # The sets the report selected (SPEC.md, "Hyperparameter search"). The report prints
 # sigma = 0.6571 for REINFORCE, outside its own range; 0.0671 is the grid value we read.

@@ -15,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from pgservice.engine.config import VARIANTS
 from pgservice.reporting.numbers import PAPER_ABLATION, PAPER_SWEEP, claims
 from pgservice.strict_json import json_safe
-from pgservice.studies import FIXED_READINGS, RATE_RULE, READINGS, VARIANTS, choose_rates, lr_of, reading_of
+from pgservice.studies import FIXED_READINGS, RATE_RULE, READINGS, choose_rates, lr_of, reading_of
 from pgservice.tracking.study_runs import log_files
 
 
@@ -83,15 +84,11 @@ def _orderings_along_rates(params, numbers) -> tuple[list[str], list[dict[str, A
     one-sided p-values: a map, not a test of the claims (the readings test those)."""
     pairs = sorted({(p["lr_actor"], p["lr_critic"]) for p in params.values() if p["lr_critic"] is not None})
     out: list[dict[str, Any]] = []
-    keys: list[tuple[str, str, str]] = []
     for lra, lrc in pairs:
         cell = {p["variant"]: numbers[n] for n, p in params.items()
                 if p["lr_actor"] == lra and p["lr_critic"] in (lrc, None)}
-        tested = claims(cell)
-        for c in tested:
-            if (c["claim"], c["a"], c["b"]) not in keys:
-                keys.append((c["claim"], c["a"], c["b"]))
-        out.append({"lr_actor": lra, "lr_critic": lrc, "claims": tested})
+        out.append({"lr_actor": lra, "lr_critic": lrc, "claims": claims(cell)})
+    keys = _claim_keys(e["claims"] for e in out)
     if not out:
         return [], out
     short = {k: f"{k[1]} {'<' if 'converges' in k[0] else '>'} {k[2]}" for k in keys}
@@ -100,13 +97,13 @@ def _orderings_along_rates(params, numbers) -> tuple[list[str], list[dict[str, A
              "criterion, or final validation return) and its one-sided Mann-Whitney p, uncorrected.", "",
              "| lr_actor | lr_critic | " + " | ".join(short[k] for k in keys) + " |", "|---|---|" + "---|" * len(keys)]
     for entry in out:
-        by = {(c["claim"], c["a"], c["b"]): c for c in entry["claims"]}
+        by = {_claim_key(c): c for c in entry["claims"]}
         cells = [(f"{by[k]['difference']:+.{0 if 'converges' in k[0] else 1}f} (p {by[k]['p_value']:.2g})"
                   if k in by and "p_value" in by[k] else "-") for k in keys]
         lines.append(f"| {entry['lr_actor']:g} | {entry['lr_critic']:g} | " + " | ".join(cells) + " |")
     lines += [""]
     for k in keys:  # the account: in how many rate pairs each ordering holds, and its range
-        found = [c for e in out for c in e["claims"] if (c["claim"], c["a"], c["b"]) == k and "p_value" in c]
+        found = [c for e in out for c in e["claims"] if _claim_key(c) == k and "p_value" in c]
         if not found:
             continue
         wanted = [c for c in found if (c["difference"] < 0) == ("converges" in k[0])]
@@ -168,6 +165,15 @@ def _lr_figure(params, numbers, out_dir: Path) -> str | None:
     return name
 
 
+def _claim_key(c: dict[str, Any]) -> tuple[str, str, str]:
+    return c["claim"], c["a"], c["b"]
+
+
+def _claim_keys(groups) -> list[tuple[str, str, str]]:
+    """Every claim tested in any of the groups of claims() results, in first-seen order."""
+    return list(dict.fromkeys(_claim_key(c) for claims_ in groups for c in claims_))
+
+
 def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dict[str, Any]]:
     """Each reading's claims (reporting.numbers.claims), Holm-adjusted across the readings,
     and the mean validation return against the report's."""
@@ -178,8 +184,7 @@ def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dic
             by_reading.setdefault(parsed[0], {})[parsed[1]] = num
     tested = {r: claims(nums) for r, nums in by_reading.items()}
     family = [r for r in by_reading if r in FIXED_READINGS]  # Holm's family; the others shown uncorrected
-    keys = sorted({(c["claim"], c["a"], c["b"]) for cs in tested.values() for c in cs},
-                  key=lambda k: [(c["claim"], c["a"], c["b"]) for cs in tested.values() for c in cs].index(k))
+    keys = _claim_keys(tested.values())
     lines = ["## Readings", ""] + [f"- **({r})** {READINGS[r]['words']}." for r in by_reading] + [""]
     header = "| claim | " + " | ".join(f"({r}) diff, p, Holm p" for r in by_reading) + " | verdict |"
     outside = [r for r in by_reading if r not in family]
@@ -191,7 +196,7 @@ def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dic
               "|" + "---|" * (len(by_reading) + 2)]
     results = []
     for key in keys:
-        per = {r: next((c for c in cs if (c["claim"], c["a"], c["b"]) == key), None) for r, cs in tested.items()}
+        per = {r: next((c for c in cs if _claim_key(c) == key), None) for r, cs in tested.items()}
         ps = {r: c["p_value"] for r, c in per.items() if c and "p_value" in c and r in family}
         adjusted = dict(zip(ps, holm(list(ps.values()))))
         cells, where = [], []

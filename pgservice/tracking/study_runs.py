@@ -15,11 +15,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pgservice.engine.config import ConfigError
+from pgservice.engine.config import VARIANTS, ConfigError
 from pgservice.tracking.schema import Artifact, Kind, Metric, Tag
-
-# The report's order of the ablation's variants (SPEC.md's table).
-VARIANT_ORDER = ("reinforce", "ac-baseline", "ac-bootstrap", "ac-full")
 
 
 def tag_column(tag: str) -> str:
@@ -105,12 +102,12 @@ def _ablation_order(g: Group) -> tuple:
     """SPEC.md's order of the variants; cells of a fidelity study (`b.ac-full`,
     `ac-full.lra0.001.lrc0.01`) by reading, then variant, then their rates."""
     parts = g.name.split(".")
-    at = next((i for i, p in enumerate(parts) if p in VARIANT_ORDER), None)
+    at = next((i for i, p in enumerate(parts) if p in VARIANTS), None)
     if at is None:
-        return ("", len(VARIANT_ORDER), 0.0, 0.0, g.name)
+        return ("", len(VARIANTS), 0.0, 0.0, g.name)
     rates = [float(p) for p in (g.trial_run.get("params.lr_actor"), g.trial_run.get("params.lr_critic"))
              if _number(p)]
-    return (".".join(parts[:at]), VARIANT_ORDER.index(parts[at]), *(rates + [0.0, 0.0])[:2], g.name)
+    return (".".join(parts[:at]), VARIANTS.index(parts[at]), *(rates + [0.0, 0.0])[:2], g.name)
 
 
 def _number(x) -> bool:

@@ -25,14 +25,20 @@ VARIANTS = {  # the four of SPEC.md with the report's selected sets
 }
 
 
+def reproduce(cwd, fixed: dict, *args: str):
+    """`reproduce-ablation` on SPEC.md's four variants with `fixed`, 3 repetitions each, in cwd;
+    the process, checked to have succeeded."""
+    (cwd / "plan.yaml").write_text(yaml.safe_dump({"repetitions": 3, "fixed": fixed, "variants": VARIANTS}))
+    proc = run_cli(["reproduce-ablation", "--config", "plan.yaml", "--no-progress", "--no-log-models", *args], cwd,
+                   timeout=1200)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    return proc
+
+
 @pytest.fixture(scope="module")
 def ablation(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("ablation")
-    plan = {"repetitions": 3, "fixed": FAST, "variants": VARIANTS}
-    (cwd / "ablation.yaml").write_text(yaml.safe_dump(plan))
-    proc = run_cli(["reproduce-ablation", "--config", "ablation.yaml", "--no-progress", "--experiment", "abl",
-                    "--output-dir", "rep", "--no-log-models"], cwd, timeout=1200)
-    assert proc.returncode == 0, proc.stderr[-4000:]
+    reproduce(cwd, FAST, "--experiment", "abl", "--output-dir", "rep")
     return cwd, json.loads((cwd / "rep" / "ablation.json").read_text())
 
 

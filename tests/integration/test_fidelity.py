@@ -11,7 +11,7 @@ from mlflow import MlflowClient
 from pgservice.reporting.fidelity import holm
 from pgservice.studies import READINGS, choose
 from tests.conftest import run_cli
-from tests.integration.test_ablation_report import VARIANTS
+from tests.integration.test_ablation_report import reproduce
 
 pytestmark = pytest.mark.slow
 
@@ -22,12 +22,8 @@ FAST = {"env": "CartPole-v1", "budget": 300, "criterion": 40.0, "criterion_windo
 @pytest.fixture(scope="module")
 def fidelity(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("fidelity")
-    plan = {"repetitions": 3, "fixed": FAST, "variants": VARIANTS}
-    (cwd / "plan.yaml").write_text(yaml.safe_dump(plan))
-    proc = run_cli(["reproduce-ablation", "--study", "fidelity", "--config", "plan.yaml", "--no-progress",
-                    "--no-log-models", "--name", "fid", "--output-dir", "rep", "--sweep-samples", "2",
-                    "--sweep-repetitions", "1", "--budget", "300", "--seed", "5"], cwd, timeout=1200)
-    assert proc.returncode == 0, proc.stderr[-4000:]
+    proc = reproduce(cwd, FAST, "--study", "fidelity", "--name", "fid", "--output-dir", "rep", "--sweep-samples", "2",
+                     "--sweep-repetitions", "1", "--budget", "300", "--seed", "5")
     return cwd, json.loads((cwd / "rep" / "fidelity.json").read_text()), proc.stdout
 
 

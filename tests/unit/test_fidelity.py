@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from pgservice.engine.config import ConfigError, build_config
+from pgservice.engine.config import VARIANTS, ConfigError, build_config
 from pgservice.engine.losses import log_probs, noisy_log_probs
 from pgservice.engine.policy import explore_probabilities, softmax_numpy
 from pgservice.engine.rollout import play
@@ -27,7 +27,6 @@ from pgservice.studies import (
     reading_of,
     readings_plan,
 )
-from pgservice.tracking.study_runs import VARIANT_ORDER
 from tests.conftest import REPO
 
 
@@ -143,7 +142,7 @@ def test_holm_matches_the_step_down_procedure():
 
 
 def test_names_that_are_not_cells_are_a_plain_ablation():
-    assert design_of(list(VARIANT_ORDER)) is None
+    assert design_of(list(VARIANTS)) is None
     assert design_of(["a.ac-full", "reinforce"]) is None
     assert lr_of("ac-full") is None and reading_of("zz.ac-full") is None
 
