@@ -13,8 +13,9 @@ own summary: the trainer's seconds, the tracking cost inside it and the wait for
 times into a scratch sqlite store, under cProfile: seconds per model and the share of
 torch.export, MLflow's model saving and the store's writes. `sweep`: the default sweep with
 per-trial figures from Tune's results: the time before the first trial reports (driver and
-Ray start-up), each trial's set-up and time outside its trainer, and the engine's share of
-trial-slot time, sum(trainer_seconds) / (wall x concurrent trials).
+Ray start-up), each trial's set-up and time outside its trainer (of it: waiting on MLflow
+commits, on Tune's reports, on checkpoints), and the engine's share of trial-slot time,
+sum(trainer_seconds) / (wall x concurrent trials). `--num-samples N` for a shorter sweep.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "benchmarks"))
 
-from sweep import pgservice, timed, trial_times  # noqa: E402 - benchmarks/sweep.py's runners
+from sweep import WAITS, pgservice, timed, trial_times  # noqa: E402 - benchmarks/sweep.py's runners
 
 
 def train(args) -> dict:
@@ -117,16 +118,21 @@ def export(args) -> dict:
 def sweep(args) -> dict:
     cwd = Path(tempfile.mkdtemp(prefix="pgservice-prof-"))
     started = time.time()
-    wall, _ = pgservice(["tune", "--algo", args.algo, "--name", "prof", "--no-progress", "--output", "out.json"], cwd)
+    extra = ["--num-samples", str(args.num_samples)] if args.num_samples else []
+    wall, _ = pgservice(["tune", "--algo", args.algo, "--name", "prof", "--no-progress", "--output", "out.json", *extra], cwd)
     trials = [{"trial": t["trial_id"], "began_s": round(t["began_at"] - started, 2), "total_s": round(t["time_total_s"], 2),
                "trainer_s": round(t["trainer_seconds"], 2), "setup_s": round(t["setup_seconds"], 2),
-               "outside_trainer_s": round(t["time_total_s"] - t["trainer_seconds"], 2)}
+               "outside_trainer_s": round(t["time_total_s"] - t["trainer_seconds"], 2),
+               **{k: round(t[k], 2) for k in WAITS}}
               for t in trial_times(cwd / "tune_results", "prof")]
     concurrent = min(len(trials), os.cpu_count() or 1)
     share = sum(t["trainer_s"] for t in trials) / (wall * concurrent)
-    print(f"{'trial':<14} {'began s':>8} {'total s':>8} {'trainer s':>10} {'setup s':>8} {'outside s':>10}")
+    print(f"{'trial':<14} {'began s':>8} {'total s':>8} {'trainer s':>10} {'setup s':>8} {'outside s':>10} "
+          f"{'commits s':>10} {'reports s':>10} {'ckpts s':>8}")
     for t in trials:
-        print(f"{t['trial']:<14} {t['began_s']:>8} {t['total_s']:>8} {t['trainer_s']:>10} {t['setup_s']:>8} {t['outside_trainer_s']:>10}")
+        print(f"{t['trial']:<14} {t['began_s']:>8} {t['total_s']:>8} {t['trainer_s']:>10} {t['setup_s']:>8} "
+              f"{t['outside_trainer_s']:>10} {t['commit_seconds']:>10} {t['tune_report_seconds']:>10} "
+              f"{t['checkpoint_seconds']:>8}")
     first = min((t["began_s"] for t in trials), default=float("nan"))
     print(f"wall {wall:.1f} s; first trial began at {first:.1f} s; engine share of trial-slot time "
           f"{100 * share:.1f} % ({concurrent} at a time)")
@@ -141,6 +147,7 @@ def main() -> None:
     ap.add_argument("--budget", type=int, default=2000)
     ap.add_argument("--runs", type=int, default=1)
     ap.add_argument("--models", type=int, default=10)
+    ap.add_argument("--num-samples", type=int, default=None, help="sweep: sets (default: the sweep's own)")
     ap.add_argument("--algo", default="reinforce", choices=["reinforce", "actor-critic"])
     args = ap.parse_args()
     result = {"train": train, "export": export, "sweep": sweep}[args.mode](args)

@@ -46,6 +46,10 @@ def pgservice(args: list[str], cwd: Path) -> tuple[float, subprocess.CompletedPr
     return timed([sys.executable, "-m", "pgservice", *args], cwd)
 
 
+# What a trial reports of its time outside the trainer (orchestration/trial.py); absent before it.
+WAITS = ("commit_seconds", "tune_report_seconds", "checkpoint_seconds")
+
+
 def trial_times(storage: Path, name: str) -> list[dict]:
     """Tune's view of each trial: its last result (time_total_s, trainer_seconds, ...)."""
     out = []
@@ -57,7 +61,8 @@ def trial_times(storage: Path, name: str) -> list[dict]:
                         # the first report's wall clock less its time_total_s: when the trial began
                         "began_at": first["timestamp"] - first["time_total_s"],
                         "trainer_seconds": last["trainer_seconds"], "setup_seconds": last["setup_seconds"],
-                        "first_report_s": first["time_total_s"], "reports": len(lines)})
+                        "first_report_s": first["time_total_s"], "reports": len(lines),
+                        **{k: last.get(k, float("nan")) for k in WAITS}})
     return out
 
 

@@ -1,10 +1,13 @@
 """Engine throughput against the report's loop written directly, in one run.
 
     python benchmarks/throughput.py [--direct-trajectories 1000] [--budget 10000] [--repetitions 20] [--breakdown]
+                                    [--also 5,50]
 
 Prints a table and a JSON line with direct_train_steps_per_s, engine_train_steps_per_s,
 train_ratio and validation_1000_seconds. Both sides train REINFORCE with the report's
 selected set (sigma 0.0671, gamma 0.9975, f 10) on CartPole-v1, one torch thread each.
+`--also` trains the engine again at each of these repetition counts (a sweep's trial has 5:
+its batches are small) and reports its rate there (engine_at_repetitions).
 Steps are environment steps that belong to a training episode (masked steps excluded).
 """
 
@@ -123,6 +126,7 @@ def main() -> None:
     ap.add_argument("--repetitions", type=int, default=20)
     ap.add_argument("--json", type=Path, default=None, help="also write the JSON here")
     ap.add_argument("--breakdown", action="store_true", help="time rollouts, env steps and updates (adds timers)")
+    ap.add_argument("--also", default="5,50", help="repetition counts the engine is also timed at ('' for none)")
     args = ap.parse_args()
     torch.set_num_threads(1)
 
@@ -172,6 +176,16 @@ def main() -> None:
         ("engine wall, s", f"{wall:.1f}"),
         ("solved", f"{out['solved']}/{args.repetitions}"),
     ]
+    out["engine_at_repetitions"] = {}
+    for reps in [int(x) for x in args.also.split(",") if x.strip()]:
+        other = Trainer(build_config({"algo": "reinforce", "repetitions": reps, "budget": args.budget}), None)
+        t = time.perf_counter()
+        done = other.run()
+        rate = other.train_steps / (other.elapsed - other.validation_seconds)
+        out["engine_at_repetitions"][str(reps)] = {
+            "engine_train_steps_per_s": round(rate, 1), "wall_seconds": round(time.perf_counter() - t, 2),
+            "solved": sum(r.status == "solved" for r in done), "train_steps": other.train_steps}
+        rows.append((f"engine at {reps} repetitions, train steps/s", f"{rate:,.0f}"))
     if parts is not None:
         out["breakdown"] = {k: round(v, 3) for k, v in parts.items()}
         out["breakdown"]["env_step_us_per_call"] = round(parts["env_step_seconds"] / parts["env_calls"] * 1e6, 1)

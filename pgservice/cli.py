@@ -105,7 +105,7 @@ def train(
     if output is not None:
         output.write_text(json.dumps(summary, indent=2))
         console.print(f"summary written to {output}", soft_wrap=True)
-    _next_steps(console, uri, summary["mlflow_parent_run_id"])
+    _next_steps(console, uri, summary["mlflow_parent_run_id"], experiment_id=summary["mlflow_experiment_id"])
 
 
 @app.command()

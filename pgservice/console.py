@@ -23,12 +23,14 @@ def resume_command(spec) -> str:
     return f"pgservice tune --resume {spec.name}{storage}"
 
 
-def next_steps(console, tracking_uri: str, run_id: str | None, what: str = "run") -> None:
-    """The run's URL in the MLflow UI and how to open the UI."""
+def next_steps(console, tracking_uri: str, run_id: str | None, what: str = "run",
+               experiment_id: str | None = None) -> None:
+    """The run's URL in the MLflow UI and how to open the UI (experiment_id, where known,
+    spares a process without MLflow loaded its import to look it up)."""
     from pgservice.tracking.ui import next_steps as lines
 
     if run_id:
-        for line in lines(tracking_uri, run_id, what):
+        for line in lines(tracking_uri, run_id, what, experiment_id):
             console.print(line, soft_wrap=True)
 
 

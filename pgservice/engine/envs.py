@@ -21,6 +21,7 @@ from functools import lru_cache
 import gymnasium as gym
 import numpy as np
 
+from pgservice.engine.cartpole import speed_up
 from pgservice.engine.config import ConfigError, short_repr
 
 BACKENDS = ("auto", "gymnasium", "envpool")
@@ -231,7 +232,7 @@ class VectorEnvPool:
             if self.backend == "envpool":
                 env = EnvPoolVector(self.env_id, num_envs, self.threads)
             else:
-                env = gym.make_vec(self.env_id, num_envs=num_envs)
+                env = speed_up(gym.make_vec(self.env_id, num_envs=num_envs))
             self._envs[num_envs] = env
         return env
 

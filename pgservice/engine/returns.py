@@ -9,7 +9,6 @@ Targets are constants for the gradient, so these work in float64 numpy.
 from __future__ import annotations
 
 import numpy as np
-from scipy.signal import lfilter
 
 
 def time_mask(lengths: np.ndarray, horizon: int) -> np.ndarray:
@@ -19,6 +18,8 @@ def time_mask(lengths: np.ndarray, horizon: int) -> np.ndarray:
 
 def reward_to_go(rewards: np.ndarray, lengths: np.ndarray, gamma: float) -> np.ndarray:
     """G_t = sum_{k>=t} gamma^(k-t) r_k within each trajectory (Algorithm 1: R <- r_t + gamma R)."""
+    from scipy.signal import lfilter  # here: scipy.signal's import (0.65 s) only where returns are computed
+
     rewards = np.where(time_mask(lengths, rewards.shape[-1]), rewards, 0.0).astype(np.float64)
     # The backward recursion y_t = r_t + gamma y_{t+1} as a first-order IIR filter run over
     # the reversed time axis (padding is zero, so it contributes nothing).

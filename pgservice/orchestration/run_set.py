@@ -39,6 +39,7 @@ def run_set(
     writer = TrackingWriter(tracking_uri)
     tracker = MlflowReporter.start(writer, experiment, config, tags={Tag.COMMAND: command},
                                    log_models=log_models)
+    tracker.warm_up()
     live = LiveProgress(config) if progress else None
     reporter = FanOutReporter([tracker] + ([live] if live else []))
     try:
@@ -68,6 +69,7 @@ def run_set(
         "wall_seconds": wall,
         "repetitions": repetition_rows(results, runs),
         "mlflow_parent_run_id": runs.get(SET),
+        "mlflow_experiment_id": writer.experiments.get(experiment),
         "tracking_seconds": tracker.seconds + wait_seconds,
     }
     console.print(set_results_table(config, results, wall))

@@ -32,6 +32,7 @@ from pgservice.orchestration.trial import STOP_SECONDS, run_trial
 from pgservice.orchestration.views import LiveTrials, output_console, sweep_results_table
 from pgservice.strict_json import json_safe
 from pgservice.tracking.schema import Kind
+from pgservice.tracking.store import warm_store
 from pgservice.tracking.sweep_runs import SweepRuns, create_sweep_run, study_params
 
 
@@ -39,7 +40,9 @@ def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[st
                address: str | None) -> SweepSpec:
     """A new sweep or ablation: Ray joined (or started) first, then its parent run in MLflow."""
     fields = {**fields, "fault": fault_from_environment()}  # fault injection for the reliability tests
+    warm = warm_store(fields["tracking_uri"])  # MLflow's import and store, read-only, beside Ray's start-up
     init_ray(address)  # join (or start) Ray before anything is written to MLflow
+    warm.join()
     study = fields.get("study", Kind.SWEEP)
     if study == Kind.ABLATION:
         what = f"the variants {', '.join(described)}, {fields['repetitions']} repetitions each"

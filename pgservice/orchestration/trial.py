@@ -2,9 +2,12 @@
 
 `run_trial` builds the set's TrainConfig from the sampled point, opens (or, restored from a
 checkpoint, adopts) its MLflow runs, runs the engine's Trainer step by step, reports its
-intermediate result (orchestration/progress.py) to Tune every `report_episodes` episodes, and
-every `checkpoint_seconds` commits its MLflow writes, reports and checkpoints (weights,
-optimisers, sigma, random state, lifecycles, the MLflow run ids). Runs are written from
+intermediate result (orchestration/progress.py) to Tune every `report_episodes` episodes
+(handing its MLflow writes to the writer process, which writes them while the trainer goes
+on), and every `checkpoint_seconds` commits its MLflow writes (waits for what is left),
+reports and checkpoints (weights, optimisers, sigma, random state, lifecycles, the MLflow
+run ids). A new trial does not wait for its runs to be created: their ids reach its
+reports once the writer has made them, and its first checkpoint at the latest. Runs are written from
 inside the trial to the configured tracking URI: sweep run (created by the driver) -> trial
 run -> one run per repetition, exactly as `pgservice train` logs them.
 
@@ -18,6 +21,8 @@ from __future__ import annotations
 
 import json
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -154,7 +159,10 @@ class TrialAttempt:
         self.logged_outage = 0.0
         self.setup_seconds = 0.0
         self.finished = False  # the final report committed: the runs are ended
+        self.runs_asked: int | None = None  # a new trial's ask() for its run ids, until answered
         self.objective_update = -1  # the update the objective was last logged at
+        # Where the trial's time outside the trainer goes (Tune's results only; benchmarks/profile_e2e.py).
+        self.waits = {"commit_seconds": 0.0, "tune_report_seconds": 0.0, "checkpoint_seconds": 0.0}
 
     def outage(self) -> float:
         return self.outage_prior + self.writer.outage_seconds - self.outage_base
@@ -171,7 +179,11 @@ class TrialAttempt:
                 tags={**mine, Tag.NODE_ID: self.node_id, **({Tag.VARIANT: self.variant} if self.variant else {})},
                 log_models=sweep.log_models, deferred=True, run_kind=Kind.TRIAL, rep_tags=mine, replace=mine,
             )
-            self.runs = self.tracker.commit()
+            # The runs are created while the trainer starts (a fresh writer is still starting
+            # up); their ids are read at a report once the writer has got there (_known_runs).
+            self.tracker.send()
+            self.runs_asked = self.writer.ask()
+            self.tracker.warm_up()
             self.trainer = Trainer(self.config, FanOutReporter([self.tracker, self.episodes]))
         else:
             trainer = self.trainer = Trainer(self.config, None)
@@ -181,6 +193,7 @@ class TrialAttempt:
             tracker.resume(update=trainer.updates)
             trainer.reporter = FanOutReporter([tracker, self.episodes])
             tracker.set_tags(SET, {Tag.RESTORED: str(self.restores)})
+            tracker.warm_up()
         self.tracker.set_tags(SET, {Tag.NODE_ID: self.node_id})
 
     def train(self) -> None:
@@ -206,6 +219,18 @@ class TrialAttempt:
                 last = time.monotonic()
         self.report(final=True)
 
+    def _standing(self, runs: dict[str, str]) -> str:
+        return json.dumps([r | {"mlflow_run_id": runs.get(f"rep{r['index']}")} for r in standing_rows(self.trainer)])
+
+    def _known_runs(self, wait: bool = False) -> dict[str, str]:
+        """The run ids, once the writer has answered open()'s ask (a restored trial has them)."""
+        if self.runs_asked is not None:
+            answer = self.writer.answered(self.runs_asked, wait=wait)
+            if answer is not None:
+                self.runs.update(answer)
+                self.runs_asked = None
+        return self.runs
+
     def _pause_period(self) -> int | None:
         return self.sweep.grace_episodes if self.sweep.scheduler == "hyperband" else None
 
@@ -220,19 +245,21 @@ class TrialAttempt:
         MLflow's writes, then report with a checkpoint of the same moment."""
         from ray import tune
 
-        trainer, tracker, runs = self.trainer, self.tracker, self.runs
+        trainer, tracker = self.trainer, self.tracker
+        # A scheduler may stop the trial at this report: the driver then needs the run ids
+        # from it (to mark the runs pruned), so with one they are waited for.
+        runs = self._known_runs(wait=self.sweep.scheduler != "none")
         rows = [r.as_dict() for r in trainer.ordered_results()]
         value = progress(trainer)
         score, solved, mean_val = objective_of(rows, value)
         trained = episodes_trained(trainer)
-        standing = [r | {"mlflow_run_id": runs.get(f"rep{r['index']}")} for r in standing_rows(trainer)]
         metrics = {
             "objective": score,
             "solved": solved,
             "mean_validation_return": mean_val,
             "finished_repetitions": len(rows),
             "episodes": self.episodes.episodes,
-            "mlflow_run_id": runs[SET],
+            "mlflow_run_id": runs.get(SET),  # None until the writer has created the runs
             "pgservice_node_id": self.node_id,
             "complete": final,
             "trainer_seconds": trainer.elapsed,
@@ -241,7 +268,8 @@ class TrialAttempt:
             "budget": self.config.budget,
             PROGRESS: value,
             AT_MARK: at_mark or final,
-            "repetitions_json": json.dumps(standing),
+            "repetitions_json": self._standing(runs),
+            **self.waits,
         }
         if self.sweep.grace_episodes:
             metrics[GRACE_UNITS] = trained / self.sweep.grace_episodes
@@ -253,14 +281,20 @@ class TrialAttempt:
         if at_mark or final:
             tracker.log_metrics(SET, [(Metric.PROGRESS, value, stamp, trained)])
         if not (checkpoint or final):
-            if self.sweep.scheduler != "none":
-                tracker.send()  # written while the scheduler judges: a stopped trial has little left to write
-            tune.report(metrics)
+            # Written while the trainer goes on: a checkpoint's (and the trial's final) commit
+            # then waits only for what came since, and a stopped trial has little left to write.
+            tracker.send()
+            with self._timed("tune_report_seconds"):
+                tune.report(metrics)
             return
         tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
         self.objective_update = trainer.updates
         self._log_outage(stamp)
-        tracker.commit()  # MLflow now holds exactly what this checkpoint holds
+        with self._timed("commit_seconds"):
+            self.runs.update(tracker.commit())  # MLflow now holds what this checkpoint holds
+        self.runs_asked = None
+        runs = self.runs
+        metrics["mlflow_run_id"], metrics["repetitions_json"] = runs[SET], self._standing(runs)
         self.finished = final
         if final and self.outage() > self.logged_outage:
             self._log_outage(stamp)  # the final commit itself waited
@@ -268,8 +302,17 @@ class TrialAttempt:
         metrics["tracking_outage_seconds"] = self.outage()
         state = {"trainer": trainer.state_dict(), "runs": runs, "episodes": self.episodes.episodes,
                  "restores": self.restores, "outage_seconds": self.outage()}
-        with checkpoint_directory(state) as d:
+        metrics.update(self.waits)
+        with self._timed("checkpoint_seconds"), checkpoint_directory(state) as d:
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
+
+    @contextmanager
+    def _timed(self, key: str) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.waits[key] += time.perf_counter() - started
 
     def stop(self) -> None:
         """Tune stopped the trial: write what it logged (with the objective as it stands), end

@@ -3,8 +3,13 @@
 from __future__ import annotations
 
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 
 import numpy as np
+
+# torch.export's programs by architecture, for this process (the tracking writer's): see _export_once.
+_PROGRAMS: dict[tuple, tuple] = {}
 
 
 def non_limit_histogram(returns: np.ndarray, truncated: np.ndarray, title: str):
@@ -68,20 +73,119 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     run = client.get_run(run_id)
     model = mlflow.initialize_logged_model(name=name, source_run_id=run_id, experiment_id=run.info.experiment_id,
                                            params=dict(run.data.params), model_type="pgservice-" + name)
-    info = mlflow.pytorch.log_model(
-        module,
-        name=name,
-        model_id=model.model_id,
-        input_example=example,
-        pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-        serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
-    )
+    with _export_once():
+        info = mlflow.pytorch.log_model(
+            module,
+            name=name,
+            model_id=model.model_id,
+            input_example=example,
+            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+            serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
+            # MLflow would load the saved model back and replay the example through it (a
+            # quarter of the time per model); tests/integration load and replay logged models.
+            validate_serving_input=False,
+        )
     client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
     if metrics:
         ts = int(time.time() * 1000)
         client.log_batch(run_id, metrics=[Metric(k, float(v), ts, 0, model_id=model.model_id)
                                           for k, v in metrics.items()])
     return info.model_uri
+
+
+@contextmanager
+def _export_once() -> Iterator[None]:
+    """While MLflow saves a model: torch.export traces each architecture once per process.
+
+    An exported program holds the traced module's own parameters (`ep.state_dict` is them),
+    so a later model of the same architecture (layer shapes, activations, softmax, example
+    and dynamic shapes) has its weights copied into that module and gets the same program,
+    now holding its weights: `torch.export.save` then writes what tracing it would have. Half
+    of a model's export cost was the trace (0.065 s of 0.22 s here). Anything the check
+    below does not recognise is traced as usual.
+    """
+    import torch
+
+    real = torch.export.export
+
+    def export(mod, args, *rest, **kw):
+        key = (_architecture(mod), tuple(tuple(a.shape) for a in args), repr(rest), repr(sorted(kw.items())))
+        hit = _PROGRAMS.get(key) if key[0] is not None else None
+        if hit is not None:
+            template, program = hit
+            with torch.no_grad():
+                for (_, mine), (_, theirs) in zip(template.named_parameters(), mod.named_parameters(), strict=True):
+                    mine.copy_(theirs)
+            return program
+        program = real(mod, args, *rest, **kw)
+        if key[0] is not None and _holds_parameters(program, mod):
+            _PROGRAMS[key] = (mod, program)
+        return program
+
+    torch.export.export = export
+    try:
+        yield
+    finally:
+        torch.export.export = real
+
+
+def _architecture(module) -> tuple | None:
+    """What makes two exported MLPs trace alike: the layers' types and shapes; None for
+    anything but Linear and parameter-free layers (activations, softmax)."""
+    import torch
+
+    parts = []
+    for layer in module.children():
+        if isinstance(layer, torch.nn.Linear):
+            parts.append(("linear", layer.in_features, layer.out_features, layer.bias is not None))
+        elif next(layer.parameters(), None) is None and not list(layer.buffers()) and not list(layer.children()):
+            parts.append((type(layer).__qualname__, repr(layer)))
+        else:
+            return None
+    return (type(module).__qualname__, tuple(parts)) if parts else None
+
+
+def _holds_parameters(program, module) -> bool:
+    """The program's state is exactly the module's parameters (the same tensors), nothing else."""
+    state = program.state_dict
+    params = dict(module.named_parameters())
+    return (set(state) == set(params) and all(state[k] is params[k] for k in params)
+            and not getattr(program, "constants", {}))
+
+
+def warm_up(models: bool = True) -> None:
+    """Import matplotlib's figure path and, with models, save a small MLP the way
+    log_torch_model does into a scratch directory: the first real model or figure of this
+    process then costs what the later ones do. Any failure is left to the real call."""
+    import shutil
+    import tempfile
+
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        plt.close(non_limit_histogram(np.array([1.0, 2.0]), np.array([False, False]), "warm-up"))
+        if not models:
+            return
+        import mlflow.pytorch
+        import torch
+
+        from pgservice.engine.policy import export_mlp
+
+        tensors = [torch.zeros(2, 3), torch.zeros(1, 3), torch.zeros(3, 2), torch.zeros(1, 2)]
+        scratch = tempfile.mkdtemp(prefix="pgservice-warm-")
+        try:
+            with _export_once():
+                mlflow.pytorch.save_model(export_mlp(tensors, True), f"{scratch}/model",
+                                          input_example=np.zeros((8, 2), dtype=np.float32),
+                                          pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+                                          serialization_format="pt2")
+        finally:
+            shutil.rmtree(scratch, ignore_errors=True)
+    except Exception:  # noqa: BLE001 - a warm-up, not a write
+        pass
 
 
 def has_softmax(module) -> bool:

@@ -211,6 +211,24 @@ class LogHistogram(Op):
 
 
 @dataclass
+class WarmUp(Op):
+    """Load and run once what logging models (and figures) needs, while the writer is idle.
+
+    A writer process's first model costs ~2 s more than the next ones (torch.export's and
+    MLflow's imports and first uses), paid when a repetition ends unless done before. Sent
+    once per writer, after the runs are created; writes nothing to the store, never fails.
+    """
+
+    label: ClassVar[str] = "warm-up"
+    models: bool = True
+
+    def apply(self, store: RunStore) -> None:
+        from pgservice.tracking.artifacts import warm_up
+
+        warm_up(self.models)
+
+
+@dataclass
 class LogModel(Op):
     """An MLP (as [W, b] tensors) exported and logged as an MLflow pytorch model; its URI tagged."""
 

@@ -7,10 +7,12 @@ episodes that did not reach the time limit (CartPole: the non-500 returns), the 
 critic) as MLflow pytorch models, and tags with status and reason (names: tracking/schema.py).
 
 The reporter only builds ops (tracking/ops.py); a TrackingWriter process applies them. In
-deferred mode (Tune trials) nothing reaches MLflow until commit(), which is called right
-before a checkpoint, so MLflow never holds more than the last checkpoint plus what is about
-to be checkpointed: a trial restored from it replays the same events into the same runs
-without duplicates.
+deferred mode (Tune trials) events are held until send() (at every reported episode mark:
+the writer writes them while the trainer goes on) or commit() (send and wait, right before a
+checkpoint). MLflow may then hold more than the last checkpoint: each send ends with the
+`committed_update` tag, and a trial restored from the checkpoint replays the same events
+into the same runs, skipping those up to that update, metric steps MLflow holds, and models
+it holds: no duplicates, nothing lost.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ from pgservice.tracking.ops import (
     Op,
     PurgeRuns,
     SetTags,
+    WarmUp,
 )
 from pgservice.tracking.schema import UPDATE_METRICS_EVERY, Artifact, Kind, Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
@@ -124,6 +127,13 @@ class MlflowReporter:
             else:
                 writer.send(AdoptRun(key, runs[key]))
         return rep
+
+    def warm_up(self) -> None:
+        """Once per writer, after the runs are opened: the writer loads what models and
+        figures need while it is idle, so the first costs no more than the next (WarmUp)."""
+        if not getattr(self.writer, "warmed_up", False):
+            self.writer.send(WarmUp(models=self.log_models))
+            self.writer.warmed_up = True
 
     def resume(self, update: int) -> None:
         """After adopt(): read back what the runs hold, so that replayed events up to the

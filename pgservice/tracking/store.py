@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import threading
 from pathlib import Path
 from urllib.parse import urlparse
 
@@ -100,3 +101,21 @@ def ensure_experiment(tracking_uri: str, name: str) -> str:
     if ExperimentTag.KIND not in exp.tags:  # made by an older pgservice, or by hand
         client.set_experiment_tag(exp.experiment_id, ExperimentTag.KIND, ExperimentTag.TRAINING)
     return exp.experiment_id
+
+
+def warm_store(tracking_uri: str) -> threading.Thread:
+    """Import MLflow and open the store (an embedded one creates its tables the first time)
+    in a background thread, reading only: a command overlaps it with Ray's start-up. Errors
+    are left for the command's own first call to report."""
+
+    def read() -> None:
+        try:
+            from mlflow import MlflowClient
+
+            MlflowClient(tracking_uri).search_experiments(max_results=1)
+        except Exception:  # noqa: BLE001 - reported by the real call, in its own words
+            pass
+
+    thread = threading.Thread(target=read, name="pgservice-store-warm-up", daemon=True)
+    thread.start()
+    return thread

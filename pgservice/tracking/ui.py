@@ -58,10 +58,10 @@ def ui_command(tracking_uri: str) -> str:
     return f"pgservice ui --tracking-uri {tracking_uri}"
 
 
-def next_steps(tracking_uri: str, run_id: str, what: str = "run") -> list[str]:
+def next_steps(tracking_uri: str, run_id: str, what: str = "run", experiment_id: str | None = None) -> list[str]:
     """The lines a long command ends with: the run's URL and how to open the UI."""
     try:
-        url = run_url(tracking_uri, experiment_of(tracking_uri, run_id), run_id)
+        url = run_url(tracking_uri, experiment_id or experiment_of(tracking_uri, run_id), run_id)
     except Exception as err:  # noqa: BLE001 - a hint, never a reason to fail the command
         return [f"MLflow {what} {run_id} at {tracking_uri} (its URL: unavailable, {one_line(err, 120)})"]
     if is_server(tracking_uri) or os.environ.get(UI_URL_ENV):

@@ -6,7 +6,9 @@ ops (tracking/ops.py) on a queue and a separate process applies them, on another
 through outages (tracking/retry.py).
 
 `barrier()` waits until everything sent before it is written (used before a checkpoint)
-and returns the key -> run id map, as `close()` does. The writer exits by itself when the
+and returns the key -> run id map, as `close()` does; `ask()` puts a barrier in the queue
+without waiting, and `answered()` reads its answer once the writer has got there (a trial
+learns its run ids without waiting for the writer's start-up). The writer exits by itself when the
 process that started it dies. A write that fails for good makes the writer *failed*: it
 writes nothing more, barrier() and close() raise TrackingError naming the first failure,
 and only EndRun (marking runs FAILED/KILLED) is still tried, once.
@@ -49,6 +51,7 @@ class WriterState:
     latest_steps: dict[str, dict[str, int]] = field(default_factory=dict)
     outage_seconds: float = 0.0
     stopped: bool = False
+    experiments: dict[str, str] = field(default_factory=dict)  # name -> id, of the runs created
 
 
 class TrackingWriter:
@@ -64,11 +67,14 @@ class TrackingWriter:
         )
         self._process.start()
         self._barriers = 0
+        self._answered = 0  # the latest barrier token the writer has answered
+        self._runs: dict[str, str] = {}
         self.closed = False
         self.failed = False  # a write failed for good: this writer writes nothing more
         self.adopted_tags: dict[str, dict[str, str]] = {}  # per adopted key: its pgservice./model_uri. tags
         self.latest_steps: dict[str, dict[str, int]] = {}  # per adopted key: metric -> latest step logged
         self.outage_seconds = 0.0  # seconds writes spent waiting for the tracking server
+        self.experiments: dict[str, str] = {}  # experiment name -> id, as of the last answer
 
     @property
     def usable(self) -> bool:
@@ -89,13 +95,43 @@ class TrackingWriter:
                 self.failed = True
                 self._inbox.cancel_join_thread()
                 raise
+            self._note(state)  # an answer to an earlier ask() as well
             if state.token == token:
-                self.adopted_tags, self.latest_steps = state.adopted_tags, state.latest_steps
-                self.outage_seconds = state.outage_seconds
-                if state.errors:
-                    self.failed = True
-                    raise TrackingError(state.errors[0])
                 return state.runs
+
+    def ask(self) -> int:
+        """A barrier not waited for: its token, for answered()."""
+        self._barriers += 1
+        self._inbox.put(_Barrier(self._barriers))
+        return self._barriers
+
+    def answered(self, token: int, wait: bool = False, timeout: float | None = None) -> dict[str, str] | None:
+        """The key -> run id map once the writer has reached barrier `token` (or a later
+        one); None before, unless `wait` (then as barrier() waits). A write that failed
+        raises TrackingError."""
+        while True:
+            if self._answered >= token:
+                return self._runs
+            try:
+                state = self._receive(self._timeout(timeout)) if wait else self._outbox.get_nowait()
+            except queue.Empty:
+                return None
+            except TrackingError:
+                self.failed = True
+                self._inbox.cancel_join_thread()
+                raise
+            self._note(state)
+
+    def _note(self, state: WriterState) -> None:
+        self.experiments.update(state.experiments)
+        if state.token is not None:
+            self._answered = max(self._answered, state.token)
+            self._runs = state.runs
+            self.adopted_tags, self.latest_steps = state.adopted_tags, state.latest_steps
+            self.outage_seconds = state.outage_seconds
+        if state.errors:
+            self.failed = True
+            raise TrackingError(state.errors[0])
 
     def close(self, timeout: float | None = None) -> dict[str, str]:
         """Write everything still queued, stop the writer, return the key -> run id map."""
@@ -106,6 +142,7 @@ class TrackingWriter:
         try:
             while True:
                 state = self._receive(self._timeout(timeout))
+                self.experiments.update(state.experiments)
                 if state.stopped:
                     break
         finally:
@@ -163,10 +200,12 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
                 return  # the trainer is gone: nothing more will come
             continue
         if isinstance(message, _Stop):
-            outbox.put(WriterState(None, dict(store.runs), list(applier.errors), stopped=True))
+            outbox.put(WriterState(None, dict(store.runs), list(applier.errors), stopped=True,
+                                   experiments=dict(store.experiments)))
             return
         if isinstance(message, _Barrier):
             outbox.put(WriterState(message.token, dict(store.runs), list(applier.errors), dict(store.adopted_tags),
-                                   dict(store.latest_steps), applier.outage_seconds))
+                                   dict(store.latest_steps), applier.outage_seconds,
+                                   experiments=dict(store.experiments)))
             continue
         applier.apply(message)

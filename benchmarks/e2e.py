@@ -1,0 +1,150 @@
+"""End-to-end wall time of the commands users run, against a base commit (issue 16).
+
+    python benchmarks/e2e.py --base 663c5b1 --runs 3 [--cases reinforce,actor-critic,ablation,train]
+
+Each case runs as a user runs it, in a fresh scratch directory (the embedded store under it,
+a local Ray), `--runs` times on each side, alternating which side goes first; the base runs
+from a git worktree of `--base` (made under /tmp if missing) with this checkout's venv. Cases:
+
+- `reinforce`: `pgservice tune --algo reinforce` (the README's main job, 10 sets x 5 reps);
+- `actor-critic`: `pgservice tune --algo actor-critic`, here through
+  `--space tune_configs/actor_critic_spec.yaml` (the base's default space: the same rates);
+- `ablation`: `pgservice reproduce-ablation`, here through `--config tune_configs/ablation_spec.yaml`;
+- `train`: `pgservice train --algo reinforce --repetitions 20 --budget 2000`, models logged.
+
+Per case: both sides' walls, the median of each and their ratio (new / base), and whether the
+results are the same to the last digit in everything but times and ids (the sweep table of
+`--output`, the ablation's ablation.json, train's summary). For the sweeps, the engine's share
+of trial-slot time, sum(trainer_seconds) / (wall x trials at a time). Prints a table and a
+JSON line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "benchmarks"))
+
+from sweep import trial_times  # noqa: E402
+
+# Keys whose values are times, ids or paths: everything else must be the same on both sides.
+VOLATILE = ("seconds", "wall", "run_id", "trial_id", "node_id", "mlflow", "timestamp", "date", "scratch",
+            "command", "registered_model", "space_file")
+
+
+def _same_shape(value):
+    """value with the volatile keys dropped, recursively (dicts, lists)."""
+    if isinstance(value, dict):
+        return {k: _same_shape(v) for k, v in value.items() if not any(w in k.lower() for w in VOLATILE)}
+    if isinstance(value, list):
+        return [_same_shape(v) for v in value]
+    return value
+
+
+def tree_for(base: str) -> Path:
+    sha = subprocess.run(["git", "rev-parse", base], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+    tree = Path(tempfile.gettempdir()) / f"pgservice-base-{sha[:10]}"
+    if not (tree / "pgservice").is_dir():
+        subprocess.run(["git", "worktree", "add", "--detach", str(tree), sha], cwd=REPO, check=True,
+                       capture_output=True)
+    return tree
+
+
+def run(tree: Path, args: list[str], cwd: Path) -> float:
+    env = {**{k: v for k, v in os.environ.items() if k not in ("MLFLOW_TRACKING_URI", "RAY_ADDRESS", "PYTHONPATH")},
+           "PGSERVICE_HOME": str(cwd), "PYTHONPATH": str(tree)}
+    started = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "pgservice", *args], cwd=cwd, env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - started
+    if proc.returncode != 0:
+        sys.exit(f"{tree}: pgservice {' '.join(args)} failed:\n{proc.stderr[-3000:]}")
+    return wall
+
+
+def case(name: str, side: str, tree: Path) -> dict:
+    cwd = Path(tempfile.mkdtemp(prefix=f"pgservice-e2e-{name}-{side}-"))
+    new = side == "new"
+    if name in ("reinforce", "actor-critic"):
+        args = ["tune", "--algo", name, "--name", "bench", "--no-progress", "--output", "out.json", "--seed", "0"]
+        if name == "actor-critic" and new:
+            args += ["--space", str(REPO / "tune_configs" / "actor_critic_spec.yaml")]
+        wall = run(tree, args, cwd)
+        out = json.loads((cwd / "out.json").read_text())
+        trials = trial_times(cwd / "tune_results", "bench")
+        at_once = min(len(trials), os.cpu_count() or 1)
+        share = sum(t["trainer_seconds"] for t in trials) / (wall * at_once)
+        return {"wall": wall, "engine_share": share, "result": _same_shape(out["trials"]),
+                "best": out["best"]["params"], "scratch": str(cwd)}
+    if name == "ablation":
+        args = ["reproduce-ablation", "--name", "bench", "--no-progress", "--output-dir", str(cwd / "report")]
+        if new:
+            args += ["--config", str(REPO / "tune_configs" / "ablation_spec.yaml")]
+        wall = run(tree, args, cwd)
+        out = json.loads((cwd / "report" / "ablation.json").read_text())
+        trials = trial_times(cwd / "tune_results", "bench")
+        at_once = min(len(trials), os.cpu_count() or 1)
+        share = sum(t["trainer_seconds"] for t in trials) / (wall * at_once) if trials else float("nan")
+        return {"wall": wall, "engine_share": share, "result": _same_shape(out), "scratch": str(cwd)}
+    if name == "train":
+        args = ["train", "--algo", "reinforce", "--repetitions", "20", "--budget", "2000", "--no-progress",
+                "--output", "s.json"]
+        wall = run(tree, args, cwd)
+        out = json.loads((cwd / "s.json").read_text())
+        return {"wall": wall, "engine_share": float("nan"), "result": _same_shape(out["repetitions"]),
+                "scratch": str(cwd)}
+    raise ValueError(name)
+
+
+def median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if len(xs) % 2 else (xs[len(xs) // 2 - 1] + xs[len(xs) // 2]) / 2
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--base", default="663c5b1")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--cases", default="reinforce,actor-critic,ablation,train")
+    args = ap.parse_args()
+    trees = {"base": tree_for(args.base), "new": REPO}
+    report = {"benchmark": "e2e", "base": args.base, "runs": args.runs, "machine": platform.node(),
+              "cpus": os.cpu_count(), "date": time.strftime("%Y-%m-%d"), "cases": {}}
+    print(f"{'case':<13} {'run':>3} {'first':>5} {'base s':>8} {'new s':>8} {'ratio':>6} {'share base':>10} "
+          f"{'share new':>9} {'same':>5}")
+    for name in args.cases.split(","):
+        rows = []
+        for k in range(args.runs):
+            order = ("base", "new") if k % 2 == 0 else ("new", "base")
+            got = {side: case(name, side, trees[side]) for side in order}
+            same = got["base"]["result"] == got["new"]["result"]
+            row = {"first": order[0], "base": round(got["base"]["wall"], 2), "new": round(got["new"]["wall"], 2),
+                   "ratio": round(got["new"]["wall"] / got["base"]["wall"], 3),
+                   "share_base": round(got["base"]["engine_share"], 3), "share_new": round(got["new"]["engine_share"], 3),
+                   "same_results": same, "scratch": {s: got[s]["scratch"] for s in order}}
+            rows.append(row)
+            print(f"{name:<13} {k + 1:>3} {order[0]:>5} {row['base']:>8} {row['new']:>8} {row['ratio']:>6} "
+                  f"{row['share_base']:>10} {row['share_new']:>9} {str(same):>5}", flush=True)
+        base_m, new_m = median([r["base"] for r in rows]), median([r["new"] for r in rows])
+        summary = {"base_median_s": round(base_m, 2), "new_median_s": round(new_m, 2),
+                   "ratio_of_medians": round(new_m / base_m, 3), "median_ratio": median([r["ratio"] for r in rows]),
+                   "engine_share_new_median": median([r["share_new"] for r in rows]),
+                   "engine_share_base_median": median([r["share_base"] for r in rows]),
+                   "all_same_results": all(r["same_results"] for r in rows), "runs": rows}
+        report["cases"][name] = summary
+        print(f"{name:<13} median base {base_m:.1f} s, new {new_m:.1f} s: ratio {new_m / base_m:.3f}; "
+              f"engine share new {summary['engine_share_new_median']}; same results {summary['all_same_results']}",
+              flush=True)
+    print(json.dumps(report))
+
+
+if __name__ == "__main__":
+    main()

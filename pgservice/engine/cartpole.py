@@ -1,0 +1,72 @@
+"""Gymnasium's CartPoleVectorEnv with a cheaper step that returns the same bits.
+
+At the batch sizes the trainer plays (5-200 envs) a vector step costs its numpy calls'
+overhead, not arithmetic: Gymnasium's step makes ~40 calls, a quarter of its time the
+assertion that the actions are in the action space. `FastCartPoleStep.step` does the same
+float64 operations on the same values in the same order, so it returns the same
+observations, rewards, terminations and truncations and draws the same resets from the
+env's own random stream (tests/unit/test_cartpole.py checks it against Gymnasium's step
+over many seeds and actions), with fewer calls:
+
+- the forces by indexing (+-10.0, as sign(a - 0.5) * 10.0 gives for a in {0, 1});
+- the Euler update as one multiply-add on the stacked derivatives, in place;
+- |x| > 2.4 for x < -2.4 | x > 2.4 (the same for every float, NaN included);
+- the resets only when an env finished at the previous step (a draw of size 0 draws
+  nothing from the generator);
+- no assertion on the actions: the engine's distributions draw them from the space.
+
+It is used only where it is exact: a CartPoleVectorEnv built by gymnasium.make_vec with
+Gymnasium's own reward and integrator (`speed_up`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+
+class FastCartPoleStep(CartPoleVectorEnv):
+    """CartPoleVectorEnv whose step is cheaper and bit-identical (see the module)."""
+
+    def step(self, action):
+        state = self.state
+        if state is None or getattr(action, "dtype", None) is None or action.dtype.kind not in "iu":
+            return super().step(action)  # Gymnasium's own checks and errors
+        x_dot, theta, theta_dot = state[1], state[2], state[3]
+        force = _FORCES[action]
+        costheta = np.cos(theta)
+        sintheta = np.sin(theta)
+        temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
+        deriv = np.empty_like(state)
+        deriv[0::2] = state[1::2]  # d x = x_dot, d theta = theta_dot
+        np.divide(self.gravity * sintheta - costheta * temp,
+                  self.length * (4.0 / 3.0 - self.masspole * np.square(costheta) / self.total_mass), out=deriv[3])
+        np.subtract(temp, self.polemass_length * deriv[3] * costheta / self.total_mass, out=deriv[1])
+        del x_dot, theta_dot
+        deriv *= self.tau
+        state += deriv  # x + tau x_dot, x_dot + tau xacc, theta + tau theta_dot, theta_dot + tau thetaacc
+        terminated = (np.abs(state[0]) > self.x_threshold) | (np.abs(theta) > self.theta_threshold_radians)
+        self.steps += 1
+        truncated = self.steps >= self.max_episode_steps
+        reward = np.ones(self.num_envs, dtype=np.float32)
+        prev = self.prev_done
+        if np.count_nonzero(prev):
+            state[:, prev] = self.np_random.uniform(low=self.low, high=self.high, size=(4, int(prev.sum())))
+            self.steps[prev] = 0
+            reward[prev] = 0.0
+            terminated[prev] = False
+            truncated[prev] = False
+        self.prev_done = terminated | truncated
+        return state.T.astype(np.float32), reward, terminated, truncated, {}
+
+
+_FORCES = np.array([-10.0, 10.0])  # force_mag * sign(a - 0.5) for a = 0, 1
+
+
+def speed_up(env):
+    """The env with FastCartPoleStep's step where that is exact (Gymnasium's CartPole vector
+    env, its reward and Euler integrator, force 10); any other env as it is."""
+    if (type(env) is CartPoleVectorEnv and not env._sutton_barto_reward and env.kinematics_integrator == "euler"
+            and env.force_mag == 10.0):
+        env.__class__ = FastCartPoleStep
+    return env

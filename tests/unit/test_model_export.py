@@ -1,0 +1,75 @@
+"""Logged models: each holds its own weights when torch.export traces an architecture once
+per process (tracking/artifacts.py), and the writer's ask()/answered() give run ids without
+waiting (tracking/writer.py)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+mlflow = pytest.importorskip("mlflow")
+
+
+@pytest.fixture()
+def store(tmp_path):
+    from pgservice.tracking.store import ensure_experiment
+
+    (tmp_path / "mlruns").mkdir()
+    uri = f"sqlite:///{tmp_path / 'mlruns' / 'mlflow.db'}"
+    return uri, ensure_experiment(uri, "export-test")
+
+
+def _mlp(seed: int, sizes: tuple[int, ...]) -> list[torch.Tensor]:
+    gen = torch.Generator().manual_seed(seed)
+    out = []
+    for a, b in zip(sizes[:-1], sizes[1:]):
+        out += [torch.randn(a, b, generator=gen), torch.randn(1, b, generator=gen)]
+    return out
+
+
+def test_every_logged_model_replays_its_own_weights(store):
+    from pgservice.engine.policy import export_mlp
+    from pgservice.tracking import artifacts
+
+    uri, experiment_id = store
+    client = mlflow.MlflowClient(uri)
+    artifacts._PROGRAMS.clear()
+    cases = [(0, (4, 64, 2), True), (1, (4, 64, 2), True), (2, (4, 64, 1), False), (3, (4, 64, 2), True),
+             (4, (4, 32, 32, 3), True), (5, (4, 64, 1), False)]
+    logged = []
+    for seed, sizes, softmax in cases:
+        run_id = client.create_run(experiment_id).info.run_id
+        tensors = _mlp(seed, sizes)
+        logged.append((artifacts.log_torch_model(uri, run_id, "actor", tensors, softmax), tensors, softmax))
+    # one trace per architecture: (4-64-2 softmax), (4-64-1), (4-32-32-3 softmax)
+    assert len(artifacts._PROGRAMS) == 3
+    rng = np.random.default_rng(0)
+    mlflow.set_tracking_uri(uri)
+    for model_uri, tensors, softmax in logged:
+        loaded = mlflow.pytorch.load_model(model_uri)
+        source = export_mlp(tensors, softmax)
+        for batch in (1, 5, 37):  # the batch dimension stays dynamic
+            x = torch.as_tensor(rng.normal(size=(batch, 4)).astype(np.float32))
+            with torch.no_grad():
+                np.testing.assert_allclose(loaded(x).numpy(), source(x).numpy(), rtol=1e-6, atol=1e-6)
+
+
+def test_writer_answers_an_ask_without_being_waited_for(store):
+    from pgservice.tracking.ops import CreateRun
+    from pgservice.tracking.writer import TrackingWriter
+
+    uri, _ = store
+    writer = TrackingWriter(uri, retry_seconds=5)
+    try:
+        writer.send(CreateRun("set", "export-test", None, "asked", {}, {}))
+        token = writer.ask()
+        first = writer.answered(token)  # the writer is still starting: no answer yet, and no wait
+        assert first is None or "set" in first
+        runs = writer.answered(token, wait=True, timeout=120)
+        assert set(runs) == {"set"} and mlflow.MlflowClient(uri).get_run(runs["set"]).info.run_name == "asked"
+        assert writer.answered(token) == runs  # answered once, kept
+        later = writer.barrier(timeout=60)  # a barrier after it reads past the ask's answer
+        assert later == runs and writer.experiments.get("export-test")
+    finally:
+        writer.close(timeout=60)
