@@ -14,7 +14,8 @@ from a git worktree of `--base` (made under /tmp if missing) with this checkout'
 
 Per case: both sides' walls, the median of each and their ratio (new / base), and whether the
 results are the same to the last digit in everything but times and ids (the sweep table of
-`--output`, the ablation's ablation.json, train's summary). For the sweeps, the engine's share
+`--output`, the ablation's ablation.json, train's summary), on the fields both sides write
+(fields added since the base are listed, not compared). For the sweeps, the engine's share
 of trial-slot time, sum(trainer_seconds) / (wall x trials at a time). Prints a table and a
 JSON line.
 """
@@ -48,6 +49,18 @@ def _same_shape(value):
     if isinstance(value, list):
         return [_same_shape(v) for v in value]
     return value
+
+
+def same(a, b, path: str = "", one_sided: set | None = None) -> bool:
+    """a == b on the keys both have (a field added since the base is not a difference: its
+    path goes into one_sided), recursively."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        if one_sided is not None:
+            one_sided.update(f"{path}/{k}".split("]", 1)[-1] for k in set(a) ^ set(b))
+        return all(same(a[k], b[k], f"{path}/{k}", one_sided) for k in set(a) & set(b))
+    if isinstance(a, list) and isinstance(b, list):
+        return len(a) == len(b) and all(same(x, y, f"{path}[{i}]", one_sided) for i, (x, y) in enumerate(zip(a, b)))
+    return a == b
 
 
 def tree_for(base: str) -> Path:
@@ -125,14 +138,15 @@ def main() -> None:
         for k in range(args.runs):
             order = ("base", "new") if k % 2 == 0 else ("new", "base")
             got = {side: case(name, side, trees[side]) for side in order}
-            same = got["base"]["result"] == got["new"]["result"]
+            added: set[str] = set()
+            same_results = same(got["base"]["result"], got["new"]["result"], one_sided=added)
             row = {"first": order[0], "base": round(got["base"]["wall"], 2), "new": round(got["new"]["wall"], 2),
                    "ratio": round(got["new"]["wall"] / got["base"]["wall"], 3),
                    "share_base": round(got["base"]["engine_share"], 3), "share_new": round(got["new"]["engine_share"], 3),
-                   "same_results": same, "scratch": {s: got[s]["scratch"] for s in order}}
+                   "same_results": same_results, "fields_on_one_side": sorted(added), "scratch": {s: got[s]["scratch"] for s in order}}
             rows.append(row)
             print(f"{name:<13} {k + 1:>3} {order[0]:>5} {row['base']:>8} {row['new']:>8} {row['ratio']:>6} "
-                  f"{row['share_base']:>10} {row['share_new']:>9} {str(same):>5}", flush=True)
+                  f"{row['share_base']:>10} {row['share_new']:>9} {str(same_results):>5}", flush=True)
         base_m, new_m = median([r["base"] for r in rows]), median([r["new"] for r in rows])
         summary = {"base_median_s": round(base_m, 2), "new_median_s": round(new_m, 2),
                    "ratio_of_medians": round(new_m / base_m, 3), "median_ratio": median([r["ratio"] for r in rows]),

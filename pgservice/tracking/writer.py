@@ -180,8 +180,26 @@ class TrackingWriter:
                     raise TrackingError(f"tracking writer did not answer within {timeout:.0f} s") from None
 
 
+# A directory: each writer process writes its cProfile stats there when it ends
+# (benchmarks/profile_e2e.py writer); unset, nothing is profiled.
+PROFILE_ENV = "PGSERVICE_WRITER_PROFILE"
+
+
 def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
     """The writer process: apply ops in order until _Stop, or until the trainer is gone."""
+    profile_dir = os.environ.get(PROFILE_ENV)
+    if not profile_dir:
+        return _apply_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds)
+    import cProfile
+
+    profiler = cProfile.Profile()
+    try:
+        return profiler.runcall(_apply_loop, tracking_uri, inbox, outbox, parent_pid, retry_seconds)
+    finally:
+        profiler.dump_stats(os.path.join(profile_dir, f"writer-{os.getpid()}.prof"))
+
+
+def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
     import logging
 
     logging.getLogger("mlflow").setLevel(logging.WARNING)
