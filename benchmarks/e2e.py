@@ -15,7 +15,8 @@ from a git worktree of `--base` (made under /tmp if missing) with this checkout'
 Per case: both sides' walls, the median of each and their ratio (new / base), and whether the
 results are the same to the last digit in everything but times and ids (the sweep table of
 `--output`, the ablation's ablation.json, train's summary), on the fields both sides write
-(fields added since the base are listed, not compared). For the sweeps, the engine's share
+(fields added since the base are listed, not compared; so is the one designed change of a
+number since 663c5b1, the objective of a set that never validated: NO_VALIDATION). For the sweeps, the engine's share
 of trial-slot time, sum(trainer_seconds) / (wall x trials at a time). Prints a table and a
 JSON line.
 """
@@ -51,15 +52,32 @@ def _same_shape(value):
     return value
 
 
-def same(a, b, path: str = "", one_sided: set | None = None) -> bool:
-    """a == b on the keys both have (a field added since the base is not a difference: its
-    path goes into one_sided), recursively."""
+# The objective of a set none of whose repetitions validated: -1e5 at the base (663c5b1),
+# -1e5 + its progress since 3ba4735 (session 7, so that a search can rank such sets). A
+# designed change of that one number, listed (known) rather than compared.
+NO_VALIDATION = -100000.0
+
+
+def _known_change(path: str, a, b) -> bool:
+    return (path.endswith("/objective") and a == NO_VALIDATION and isinstance(b, float)
+            and NO_VALIDATION < b <= NO_VALIDATION + 1000.0)
+
+
+def same(a, b, path: str = "", one_sided: set | None = None, known: set | None = None) -> bool:
+    """a (the base's) == b on the keys both have, recursively. A field added since the base
+    is not a difference (its path goes into one_sided); a field the base has and b lacks is."""
     if isinstance(a, dict) and isinstance(b, dict):
+        if set(a) - set(b):
+            return False
         if one_sided is not None:
-            one_sided.update(f"{path}/{k}".split("]", 1)[-1] for k in set(a) ^ set(b))
-        return all(same(a[k], b[k], f"{path}/{k}", one_sided) for k in set(a) & set(b))
+            one_sided.update(f"{path}/{k}".split("]", 1)[-1] for k in set(b) - set(a))
+        return all(same(a[k], b[k], f"{path}/{k}", one_sided, known) for k in set(a) & set(b))
     if isinstance(a, list) and isinstance(b, list):
-        return len(a) == len(b) and all(same(x, y, f"{path}[{i}]", one_sided) for i, (x, y) in enumerate(zip(a, b)))
+        return len(a) == len(b) and all(same(x, y, f"{path}[{i}]", one_sided, known)
+                                        for i, (x, y) in enumerate(zip(a, b)))
+    if a != b and known is not None and _known_change(path, a, b):
+        known.add(path)
+        return True
     return a == b
 
 
@@ -139,11 +157,13 @@ def main() -> None:
             order = ("base", "new") if k % 2 == 0 else ("new", "base")
             got = {side: case(name, side, trees[side]) for side in order}
             added: set[str] = set()
-            same_results = same(got["base"]["result"], got["new"]["result"], one_sided=added)
+            known: set[str] = set()
+            same_results = same(got["base"]["result"], got["new"]["result"], one_sided=added, known=known)
             row = {"first": order[0], "base": round(got["base"]["wall"], 2), "new": round(got["new"]["wall"], 2),
                    "ratio": round(got["new"]["wall"] / got["base"]["wall"], 3),
                    "share_base": round(got["base"]["engine_share"], 3), "share_new": round(got["new"]["engine_share"], 3),
-                   "same_results": same_results, "fields_on_one_side": sorted(added), "scratch": {s: got[s]["scratch"] for s in order}}
+                   "same_results": same_results, "fields_on_one_side": sorted(added),
+                   "known_changes": sorted(known), "scratch": {s: got[s]["scratch"] for s in order}}
             rows.append(row)
             print(f"{name:<13} {k + 1:>3} {order[0]:>5} {row['base']:>8} {row['new']:>8} {row['ratio']:>6} "
                   f"{row['share_base']:>10} {row['share_new']:>9} {str(same_results):>5}", flush=True)

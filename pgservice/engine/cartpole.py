@@ -8,12 +8,13 @@ observations, rewards, terminations and truncations and draws the same resets fr
 env's own random stream (tests/unit/test_cartpole.py checks it against Gymnasium's step
 over many seeds and actions), with fewer calls:
 
-- the forces by indexing (+-10.0, as sign(a - 0.5) * 10.0 gives for a in {0, 1});
+- the forces by one comparison (+-10.0, as sign(a - 0.5) * 10.0 gives for any integer a);
 - the Euler update as one multiply-add on the stacked derivatives, in place;
 - |x| > 2.4 for x < -2.4 | x > 2.4 (the same for every float, NaN included);
 - the resets only when an env finished at the previous step (a draw of size 0 draws
   nothing from the generator);
-- no assertion on the actions: the engine's distributions draw them from the space.
+- no assertion on the actions: the engine's distributions draw them from the space (an
+  action array of another dtype or shape takes Gymnasium's step, checks and errors).
 
 It is used only where it is exact: a CartPoleVectorEnv built by gymnasium.make_vec with
 Gymnasium's own reward and integrator (`speed_up`).
@@ -30,10 +31,11 @@ class FastCartPoleStep(CartPoleVectorEnv):
 
     def step(self, action):
         state = self.state
-        if state is None or getattr(action, "dtype", None) is None or action.dtype.kind not in "iu":
+        if (state is None or getattr(action, "dtype", None) is None or action.dtype.kind not in "iu"
+                or action.shape != (self.num_envs,)):
             return super().step(action)  # Gymnasium's own checks and errors
         x_dot, theta, theta_dot = state[1], state[2], state[3]
-        force = _FORCES[action]
+        force = np.where(action > 0, self.force_mag, -self.force_mag)  # sign(a - 0.5) * force_mag for any integer
         costheta = np.cos(theta)
         sintheta = np.sin(theta)
         temp = (force + self.polemass_length * np.square(theta_dot) * sintheta) / self.total_mass
@@ -59,8 +61,6 @@ class FastCartPoleStep(CartPoleVectorEnv):
         self.prev_done = terminated | truncated
         return state.T.astype(np.float32), reward, terminated, truncated, {}
 
-
-_FORCES = np.array([-10.0, 10.0])  # force_mag * sign(a - 0.5) for a = 0, 1
 
 
 def speed_up(env):

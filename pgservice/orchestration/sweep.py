@@ -40,9 +40,11 @@ def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[st
                address: str | None) -> SweepSpec:
     """A new sweep or ablation: Ray joined (or started) first, then its parent run in MLflow."""
     fields = {**fields, "fault": fault_from_environment()}  # fault injection for the reliability tests
+    import ray  # noqa: F401 - imported before the thread, so the two imports never interleave
+
     warm = warm_store(fields["tracking_uri"])  # MLflow's import and store, read-only, beside Ray's start-up
     init_ray(address)  # join (or start) Ray before anything is written to MLflow
-    warm.join()
+    warm.join(timeout=120)
     study = fields.get("study", Kind.SWEEP)
     if study == Kind.ABLATION:
         what = f"the variants {', '.join(described)}, {fields['repetitions']} repetitions each"
@@ -55,6 +57,20 @@ def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[st
         description=f"{study} {fields['name']} ({fields['algo']}): {what}. Trials are nested below, their "
                     f"repetitions below them.")
     return SweepSpec(**fields)
+
+
+def _fill_run_ids(runs: SweepRuns, entries: list[dict[str, Any]]) -> None:
+    """Run ids a trial's last result did not carry (it ended before its first checkpoint,
+    while the writer was still creating its runs), read back from MLflow by trial id."""
+    missing = [e for e in entries if e["trial_id"] and (
+        not e["mlflow_run_id"] or any(not r["mlflow_run_id"] for r in e["repetitions"]))]
+    if not missing:
+        return
+    found = runs.trial_run_ids()
+    for entry in missing:
+        entry["mlflow_run_id"] = entry["mlflow_run_id"] or found.get((entry["trial_id"], None))
+        for i, rep in enumerate(entry["repetitions"]):
+            rep["mlflow_run_id"] = rep["mlflow_run_id"] or found.get((entry["trial_id"], str(i)))
 
 
 def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: int = 0, progress: bool = True,
@@ -90,6 +106,7 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             runs.end(status)
     wall = time.perf_counter() - started
     entries = sweep_entries(grid, names, pruning=spec.scheduler != "none")
+    _fill_run_ids(runs, entries)
     pruned = [e for e in entries if e["status"] == "PRUNED" and e["mlflow_run_id"]]
     # A stopped trial writes what it logged and ends its runs itself; Tune does not wait for that.
     runs.wait_ended([e["mlflow_run_id"] for e in pruned], timeout=STOP_SECONDS)

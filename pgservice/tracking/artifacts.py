@@ -109,7 +109,8 @@ def _export_once() -> Iterator[None]:
     real = torch.export.export
 
     def export(mod, args, *rest, **kw):
-        key = (_architecture(mod), tuple(tuple(a.shape) for a in args), repr(rest), repr(sorted(kw.items())))
+        key = (_architecture(mod), tuple((tuple(a.shape), str(a.dtype)) for a in args), repr(rest),
+               repr(sorted(kw.items())))
         hit = _PROGRAMS.get(key) if key[0] is not None else None
         if hit is not None:
             template, program = hit
@@ -130,19 +131,24 @@ def _export_once() -> Iterator[None]:
 
 
 def _architecture(module) -> tuple | None:
-    """What makes two exported MLPs trace alike: the layers' types and shapes; None for
-    anything but Linear and parameter-free layers (activations, softmax)."""
+    """What makes two exported MLPs trace alike: the layers' classes and shapes; None for
+    anything but Linear, ReLU, Tanh and Softmax layers of an eval-mode module."""
     import torch
 
+    if module.training:
+        return None
     parts = []
     for layer in module.children():
-        if isinstance(layer, torch.nn.Linear):
-            parts.append(("linear", layer.in_features, layer.out_features, layer.bias is not None))
-        elif next(layer.parameters(), None) is None and not list(layer.buffers()) and not list(layer.children()):
-            parts.append((type(layer).__qualname__, repr(layer)))
+        if type(layer) is torch.nn.Linear:
+            parts.append((torch.nn.Linear, layer.in_features, layer.out_features, layer.bias is not None,
+                          str(layer.weight.dtype)))
+        elif type(layer) in (torch.nn.ReLU, torch.nn.Tanh):
+            parts.append((type(layer),))
+        elif type(layer) is torch.nn.Softmax:
+            parts.append((torch.nn.Softmax, layer.dim))
         else:
             return None
-    return (type(module).__qualname__, tuple(parts)) if parts else None
+    return (type(module), tuple(parts)) if parts else None
 
 
 def _holds_parameters(program, module) -> bool:

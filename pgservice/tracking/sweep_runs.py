@@ -18,7 +18,7 @@ from typing import Any
 
 from pgservice.engine.lifecycle import State
 from pgservice.strict_json import json_safe
-from pgservice.tracking.schema import Alias, Artifact, Metric, Tag
+from pgservice.tracking.schema import Alias, Artifact, Kind, Metric, Tag
 from pgservice.tracking.store import ensure_experiment
 
 
@@ -105,6 +105,19 @@ class SweepRuns:
         """Every run below the sweep (trials and repetitions)."""
         return [TrialRun(r.info.run_id, r.data.tags.get(Tag.TRIAL_ID), r.data.tags.get(Tag.KIND), dict(r.data.params),
                          dict(r.data.tags)) for r in self._search()]
+
+    def trial_run_ids(self) -> dict[tuple[str, str | None], str]:
+        """(trial id, None) -> the trial's run id and (trial id, repetition index) -> the
+        repetition's, for the sweep's runs (deleted ones left out)."""
+        out = {}
+        for run in self.runs():
+            if run.trial_id is None:
+                continue
+            if run.kind == Kind.TRIAL:
+                out[(run.trial_id, None)] = run.run_id
+            elif run.kind == Kind.REPETITION:
+                out[(run.trial_id, run.tags.get(Tag.REPETITION))] = run.run_id
+        return out
 
     def supersede(self, run_id: str) -> None:
         """Delete (soft: MLflow keeps it, deleted) a run of a trial whose set was trained again."""

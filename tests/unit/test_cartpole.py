@@ -60,3 +60,24 @@ def test_only_exact_envs_are_sped_up():
     acrobot = gym.make_vec("Acrobot-v1", num_envs=2, vectorization_mode="sync")
     assert speed_up(acrobot) is acrobot and type(acrobot) is not FastCartPoleStep
     assert type(VectorEnvPool("CartPole-v1").get(4)) is FastCartPoleStep
+
+
+def test_any_integer_action_pushes_as_gymnasiums_arithmetic_does():
+    """Off the engine's path (it sends 0 and 1): any integer a pushes with sign(a - 0.5) * 10,
+    as Gymnasium's step computes when its assertion is off (python -O)."""
+    ours, theirs = speed_up(gym.make_vec("CartPole-v1", num_envs=16)), gym.make_vec("CartPole-v1", num_envs=16)
+    theirs.action_space.contains = lambda action: True  # Gymnasium's arithmetic without its assertion
+    ours.reset(seed=5)
+    theirs.reset(seed=5)
+    rng = np.random.default_rng(5)
+    for _ in range(300):
+        act = rng.integers(-3, 4, 16)
+        for x, y in zip(ours.step(act)[:4], theirs.step(act)[:4]):
+            assert x.tobytes() == y.tobytes()
+
+
+def test_an_action_of_another_shape_takes_gymnasiums_step():
+    env = speed_up(gym.make_vec("CartPole-v1", num_envs=3))
+    env.reset(seed=0)
+    with pytest.raises(AssertionError):
+        env.step(np.array([[0], [1], [1]]))  # (3, 1): Gymnasium's own check refuses it

@@ -4,6 +4,8 @@ waiting (tracking/writer.py)."""
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -36,14 +38,14 @@ def test_every_logged_model_replays_its_own_weights(store):
     client = mlflow.MlflowClient(uri)
     artifacts._PROGRAMS.clear()
     cases = [(0, (4, 64, 2), True), (1, (4, 64, 2), True), (2, (4, 64, 1), False), (3, (4, 64, 2), True),
-             (4, (4, 32, 32, 3), True), (5, (4, 64, 1), False)]
+             (4, (4, 32, 32, 3), True), (5, (4, 64, 1), False), (6, (4, 64, 2), False), (7, (4, 64, 2), False)]
     logged = []
     for seed, sizes, softmax in cases:
         run_id = client.create_run(experiment_id).info.run_id
         tensors = _mlp(seed, sizes)
         logged.append((artifacts.log_torch_model(uri, run_id, "actor", tensors, softmax), tensors, softmax))
-    # one trace per architecture: (4-64-2 softmax), (4-64-1), (4-32-32-3 softmax)
-    assert len(artifacts._PROGRAMS) == 3
+    # one trace per architecture: 4-64-2 with and without softmax, 4-64-1, 4-32-32-3 softmax
+    assert len(artifacts._PROGRAMS) == 4
     rng = np.random.default_rng(0)
     mlflow.set_tracking_uri(uri)
     for model_uri, tensors, softmax in logged:
@@ -64,8 +66,9 @@ def test_writer_answers_an_ask_without_being_waited_for(store):
     try:
         writer.send(CreateRun("set", "export-test", None, "asked", {}, {}))
         token = writer.ask()
-        first = writer.answered(token)  # the writer is still starting: no answer yet, and no wait
-        assert first is None or "set" in first
+        started = time.perf_counter()
+        first = writer.answered(token)  # the writer is still importing MLflow: no answer yet, and no wait
+        assert time.perf_counter() - started < 0.5 and first is None
         runs = writer.answered(token, wait=True, timeout=120)
         assert set(runs) == {"set"} and mlflow.MlflowClient(uri).get_run(runs["set"]).info.run_name == "asked"
         assert writer.answered(token) == runs  # answered once, kept
