@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import time
 
+import mlflow  # a core dependency (pyproject.toml): never skipped
 import numpy as np
 import pytest
 import torch
-
-mlflow = pytest.importorskip("mlflow")
 
 
 @pytest.fixture()
