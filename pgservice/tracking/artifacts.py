@@ -12,40 +12,43 @@ import numpy as np
 _PROGRAMS: dict[tuple, tuple] = {}
 
 
+def _histogram_axes():
+    """A 6 x 3.5 in figure and its axes, with fixed margins (no tight_layout, which cost a
+    validation more than drawing it) and no pyplot (nothing to close, no global state)."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6, 3.5))
+    fig.subplots_adjust(left=0.11, right=0.97, bottom=0.14, top=0.9)
+    return fig, fig.add_subplot()
+
+
+def _hist(ax, values: np.ndarray) -> None:
+    # One filled outline, not a patch per bin: the same picture (the bins touch, unedged).
+    ax.hist(values, bins=min(50, max(5, values.size // 4)), color="tab:blue", alpha=0.8, histtype="stepfilled", lw=0)
+
+
 def non_limit_histogram(returns: np.ndarray, truncated: np.ndarray, title: str):
     """A matplotlib figure of the returns of episodes that ended before the time limit."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
+    fig, ax = _histogram_axes()
     short = returns[~truncated]
     if short.size:
-        ax.hist(short, bins=min(50, max(5, short.size // 4)), color="tab:blue", alpha=0.8)
+        _hist(ax, short)
     ax.set_title(f"{title}: {short.size} of {returns.size} episodes below the time limit")
     ax.set_xlabel("validation return")
     ax.set_ylabel("episodes")
-    fig.tight_layout()
     return fig
 
 
 def return_histogram(returns: np.ndarray, threshold: float, title: str):
     """A matplotlib figure of every validation return, the passing threshold marked."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3.5))
-    ax.hist(returns, bins=min(50, max(5, returns.size // 4)), color="tab:blue", alpha=0.8)
+    fig, ax = _histogram_axes()
+    _hist(ax, returns)
     ax.axvline(threshold, color="tab:red", ls="--", lw=1.2, label=f"threshold {threshold:g}")
     ax.axvline(float(np.mean(returns)), color="black", lw=1.0, label=f"mean {np.mean(returns):.1f}")
     ax.set_title(f"{title}: {returns.size} episodes, {(returns >= threshold).mean():.0%} at or above the threshold")
     ax.set_xlabel("validation return")
     ax.set_ylabel("episodes")
     ax.legend(fontsize=8)
-    fig.tight_layout()
     return fig
 
 
@@ -167,12 +170,10 @@ def warm_up(models: bool = True) -> None:
     import tempfile
 
     try:
-        import matplotlib
+        import io
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-
-        plt.close(non_limit_histogram(np.array([1.0, 2.0]), np.array([False, False]), "warm-up"))
+        non_limit_histogram(np.array([1.0, 2.0]), np.array([False, False]), "warm-up").savefig(io.BytesIO(),
+                                                                                              format="png")
         if not models:
             return
         import mlflow.pytorch

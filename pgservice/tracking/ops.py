@@ -40,6 +40,25 @@ class RunStore:
         self.experiments: dict[str, str] = {}
         self.retrying = False  # the op being applied was tried before (CreateRun looks for its token)
         self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
+        self._bulk: Any = None  # tracking/bulk_metrics.py's writer, or False for MLflow's log_batch
+
+    def log_metrics(self, parts: list[tuple[str, list[MetricPoint]]]) -> None:
+        """Metric points into runs ((run id, points), in order): in one transaction for a
+        sqlite or PostgreSQL store (tracking/bulk_metrics.py, the same rows MLflow writes),
+        else by MLflow's log_batch."""
+        if self._bulk is None:
+            from pgservice.tracking.bulk_metrics import BulkMetrics
+
+            self._bulk = BulkMetrics.for_client(self.client) or False
+        if self._bulk:
+            self._bulk.log_many(parts)
+            return
+        from mlflow.entities import Metric
+
+        for run_id, points in parts:
+            items = [Metric(k, v, ts, step) for k, v, ts, step in points]
+            for i in range(0, len(items), METRIC_BATCH):
+                self.client.log_batch(run_id, metrics=items[i : i + METRIC_BATCH])
 
     def experiment_id(self, name: str) -> str:
         if name not in self.experiments:
@@ -142,19 +161,50 @@ class PurgeRuns(Op):
 
 @dataclass
 class LogMetrics(Op):
-    """Metric points, in batches of METRIC_BATCH."""
+    """Metric points (RunStore.log_metrics)."""
 
     label: ClassVar[str] = "metrics"
     key: str
     metrics: list[MetricPoint]
 
     def apply(self, store: RunStore) -> None:
-        from mlflow.entities import Metric
+        store.log_metrics([(store.runs[self.key], self.metrics)])
 
-        run_id = store.runs[self.key]
-        items = [Metric(k, v, ts, step) for k, v, ts, step in self.metrics]
-        for i in range(0, len(items), METRIC_BATCH):
-            store.client.log_batch(run_id, metrics=items[i : i + METRIC_BATCH])
+
+@dataclass
+class LogMetricsMany(Op):
+    """Metric points of several runs, written together (one transaction on a SQL store): the
+    reporter's and the writer's merge of consecutive LogMetrics (`merge_metrics`)."""
+
+    label: ClassVar[str] = "metrics"
+    parts: list[LogMetrics]
+
+    def apply(self, store: RunStore) -> None:
+        store.log_metrics([(store.runs[p.key], p.metrics) for p in self.parts])
+
+    def points(self) -> int:
+        return sum(len(p.metrics) for p in self.parts)
+
+
+MERGE_POINTS = 20_000  # at most this many points in one merged write
+
+
+def merge_metrics(ops: list[Op]) -> list[Op]:
+    """The ops in order, each run of consecutive LogMetrics / LogMetricsMany (up to
+    MERGE_POINTS points) as one LogMetricsMany: what they write, and its order, is unchanged."""
+    out: list[Op] = []
+    for op in ops:
+        parts = [op] if isinstance(op, LogMetrics) else op.parts if isinstance(op, LogMetricsMany) else None
+        last = out[-1] if out else None
+        if parts is None:
+            out.append(op)
+        elif isinstance(last, LogMetricsMany) and last.points() + sum(len(p.metrics) for p in parts) <= MERGE_POINTS:
+            last.parts.extend(parts)
+        elif isinstance(last, LogMetrics) and len(last.metrics) + sum(len(p.metrics) for p in parts) <= MERGE_POINTS:
+            out[-1] = LogMetricsMany([last, *parts])
+        else:
+            out.append(LogMetricsMany(list(parts)) if isinstance(op, LogMetricsMany) else op)
+    return out
 
 
 @dataclass
@@ -198,16 +248,11 @@ class LogHistogram(Op):
     threshold: float | None = None
 
     def apply(self, store: RunStore) -> None:
-        import matplotlib.pyplot as plt
-
         from pgservice.tracking.artifacts import non_limit_histogram, return_histogram
 
         fig = (non_limit_histogram(self.returns, self.truncated, self.title) if self.threshold is None
                else return_histogram(self.returns, self.threshold, self.title))
-        try:
-            store.client.log_figure(store.runs[self.key], fig, self.path)
-        finally:
-            plt.close(fig)
+        store.client.log_figure(store.runs[self.key], fig, self.path)
 
 
 @dataclass

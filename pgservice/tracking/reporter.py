@@ -42,6 +42,7 @@ from pgservice.tracking.ops import (
     PurgeRuns,
     SetTags,
     WarmUp,
+    merge_metrics,
 )
 from pgservice.tracking.schema import UPDATE_METRICS_EVERY, Artifact, Kind, Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
@@ -256,11 +257,14 @@ class MlflowReporter:
             # Never backwards: a restored trial replaying updates MLflow already holds.
             committed = max(self.current_update, self.skip_until_update)
             self.queued.append(SetTags(SET, {Tag.COMMITTED_UPDATE: str(committed)}))
+        out = []
         for op in self.queued:
             if isinstance(op, LogMetrics) and op.key in self.logged_steps:
                 op = LogMetrics(op.key, self._not_logged(op.key, op.metrics))
                 if not op.metrics:
                     continue
+            out.append(op)
+        for op in merge_metrics(out):  # consecutive metrics (all repetitions') in one write
             self.writer.send(op)
         self.queued.clear()
 

@@ -22,7 +22,7 @@ import queue
 import time
 from dataclasses import dataclass, field
 
-from pgservice.tracking.ops import Op, RunStore
+from pgservice.tracking.ops import MERGE_POINTS, LogMetrics, LogMetricsMany, Op, RunStore, SetTags, merge_metrics
 from pgservice.tracking.retry import RetryingApplier, default_retry_seconds
 
 
@@ -185,6 +185,38 @@ class TrackingWriter:
 PROFILE_ENV = "PGSERVICE_WRITER_PROFILE"
 
 
+def _points(op: Op) -> int:
+    if isinstance(op, LogMetricsMany):
+        return op.points()
+    return len(op.metrics) if isinstance(op, LogMetrics) else 0
+
+
+def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
+    """first and the metric and tag writes already waiting behind it, as one metrics write
+    (one transaction instead of one per run and mark, up to MERGE_POINTS points) followed by
+    the tags, one write a run (a later value of a tag replaces an earlier one); and the first
+    other message read, to apply next.
+
+    Only metrics move ahead of tags: a tag never claims that MLflow lacks a metric, and the
+    one that claims it holds them (the committed update) then comes after all of them."""
+    metrics, tags, held, points = [first], {}, None, _points(first)
+    while True:
+        try:
+            message = inbox.get_nowait()
+        except queue.Empty:
+            break
+        if isinstance(message, SetTags):
+            tags.setdefault(message.key, {}).update(message.tags)
+            continue
+        if not isinstance(message, (LogMetrics, LogMetricsMany)) or points + _points(message) > MERGE_POINTS:
+            held = message
+            break
+        metrics.append(message)
+        points += _points(message)
+    out = merge_metrics(metrics) if len(metrics) > 1 else metrics
+    return out + [SetTags(key, values) for key, values in tags.items()], held
+
+
 def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
     """The writer process: apply ops in order until _Stop, or until the trainer is gone."""
     profile_dir = os.environ.get(PROFILE_ENV)
@@ -192,14 +224,26 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
         return _apply_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds)
     import cProfile
 
-    profiler = cProfile.Profile()
+    profiler = cProfile.Profile(time.process_time)  # CPU seconds: what the writer takes from trainers
+    path = os.path.join(profile_dir, f"writer-{os.getpid()}.prof")
+    last = [time.monotonic()]
+
+    def dump(force: bool = False) -> None:
+        # Also every 10 s: a sweep's worker (and its writer) may be killed, not stopped.
+        if force or time.monotonic() - last[0] >= 10.0:
+            profiler.dump_stats(path)  # (it disables the profiler)
+            profiler.enable()
+            last[0] = time.monotonic()
+
+    profiler.enable()
     try:
-        return profiler.runcall(_apply_loop, tracking_uri, inbox, outbox, parent_pid, retry_seconds)
+        return _apply_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds, dump)
     finally:
-        profiler.dump_stats(os.path.join(profile_dir, f"writer-{os.getpid()}.prof"))
+        profiler.disable()
+        profiler.dump_stats(path)
 
 
-def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
+def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float, tick=None) -> None:
     import logging
 
     logging.getLogger("mlflow").setLevel(logging.WARNING)
@@ -210,12 +254,23 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
     applier = RetryingApplier(RunStore(tracking_uri), retry_seconds, parent_pid)
     store = applier.store
+    held = None  # a message read ahead while merging metrics, applied next
     while True:
-        try:
-            message = inbox.get(timeout=1.0)
-        except queue.Empty:
-            if os.getppid() != parent_pid:
-                return  # the trainer is gone: nothing more will come
+        if tick is not None:
+            tick()
+        if held is not None:
+            message, held = held, None
+        else:
+            try:
+                message = inbox.get(timeout=1.0)
+            except queue.Empty:
+                if os.getppid() != parent_pid:
+                    return  # the trainer is gone: nothing more will come
+                continue
+        if isinstance(message, (LogMetrics, LogMetricsMany)):
+            merged, held = _merge_waiting(message, inbox)
+            for op in merged:
+                applier.apply(op)
             continue
         if isinstance(message, _Stop):
             outbox.put(WriterState(None, dict(store.runs), list(applier.errors), stopped=True,
