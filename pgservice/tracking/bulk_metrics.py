@@ -13,8 +13,13 @@ batch: what MLflow's log_batch would leave in the database, row for row
   as MLflow drops it (a retried write re-sends its points with their original timestamps);
 - NaN is stored as 0 with its flag, +-inf as +-max float, as MLflow stores them;
 - a run's latest value of a key is replaced only by a point with a greater
-  (step, timestamp, value), as MLflow's `_update_latest_metrics_if_necessary` decides;
+  (step, timestamp, value), as MLflow's `_update_latest_metrics_if_necessary` decides (here
+  one upsert, which a concurrent first write of the same key cannot make fail);
 - a run that does not exist, or is deleted, fails the write with MLflow's error codes.
+
+Several runs' points (a merged write, tracking/ops.py's LogMetricsMany) go in one
+transaction: a write refused for one run (deleted, a bad name) writes none of them, and the
+writer reports it as it reports any write that failed for good.
 
 Used for sqlite and PostgreSQL stores; any other store (a tracking server over HTTP, MySQL,
 MSSQL), or PGSERVICE_BULK_METRICS=0, goes through MLflow's `log_batch`.
@@ -25,7 +30,7 @@ from __future__ import annotations
 import math
 import os
 from collections.abc import Sequence
-from numbers import Number
+from numbers import Integral, Number, Real
 from typing import Any
 
 from pgservice.tracking.ops import MetricPoint
@@ -44,6 +49,14 @@ def _sanitize(value: float) -> tuple[bool, float]:
     return False, value
 
 
+def _whole(value: object) -> bool:
+    """An integer (Python's or numpy's), or a float with no fractional part."""
+    if isinstance(value, bool) or not isinstance(value, Number):
+        return False
+    return isinstance(value, Integral) or (isinstance(value, Real) and math.isfinite(value)
+                                            and float(value).is_integer())
+
+
 class BulkMetrics:
     """Writes metric points of one run in one transaction; see the module's docstring."""
 
@@ -58,8 +71,17 @@ class BulkMetrics:
             from sqlalchemy.dialects.sqlite import insert
         else:
             from sqlalchemy.dialects.postgresql import insert
+        from sqlalchemy import tuple_
+
         self.insert_new = insert(self.metrics).on_conflict_do_nothing()
-        self.insert_latest = insert(self.latest)
+        # MLflow's _update_latest_metrics_if_necessary as one statement, safe against a
+        # concurrent first write of the same key (no read, then insert).
+        upsert = insert(self.latest)
+        new, held = upsert.excluded, self.latest.c
+        self.upsert_latest = upsert.on_conflict_do_update(
+            index_elements=[held.key, held.run_uuid],
+            set_={"value": new.value, "timestamp": new.timestamp, "step": new.step, "is_nan": new.is_nan},
+            where=tuple_(new.step, new.timestamp, new.value) > tuple_(held.step, held.timestamp, held.value))
         self.checked_keys: set[str] = set()
 
     @classmethod
@@ -105,27 +127,10 @@ class BulkMetrics:
                     raise MlflowException(f"The run {run_id} must be in the 'active' state. "
                                           f"Current state is {stages[run_id]}.", INVALID_PARAMETER_VALUE)
             session.execute(self.insert_new, rows)
-            for run_id, top in sorted(best.items()):
-                if not top:
-                    continue
-                held = {
-                    key: (step, ts, value)
-                    for key, step, ts, value in session.execute(
-                        select(latest.key, latest.step, latest.timestamp, latest.value)
-                        .where(latest.run_uuid == run_id, latest.key.in_(sorted(top)))
-                        .order_by(latest.key)
-                        .with_for_update())  # PostgreSQL locks the rows, as MLflow does; sqlite ignores it
-                }
-                new = [row for key, row in top.items() if key not in held]
-                if new:
-                    session.execute(self.insert_latest, new)
-                for key, row in top.items():
-                    if key in held and (row["step"], row["timestamp"], row["value"]) > held[key]:
-                        session.execute(
-                            self.latest.update()
-                            .where(latest.run_uuid == run_id, latest.key == key)
-                            .values(value=row["value"], timestamp=row["timestamp"], step=row["step"],
-                                    is_nan=row["is_nan"]))
+            # One upsert: a key's row is replaced only by a greater (step, timestamp, value).
+            latest = [row for top in best.values() for row in top.values()]
+            if latest:
+                session.execute(self.upsert_latest, latest)
 
     def _rows(self, run_id: str, points: Sequence[MetricPoint], rows: list[dict], best: dict[str, dict]) -> None:
         """Add the metrics table's rows of one run to rows, checked as MLflow checks them,
@@ -133,19 +138,21 @@ class BulkMetrics:
         of equals."""
         from mlflow.exceptions import MlflowException
         from mlflow.protos.databricks_pb2 import INVALID_PARAMETER_VALUE
-        from mlflow.utils.validation import _validate_metric_name
+        from mlflow.utils.validation import MAX_ENTITY_KEY_LENGTH, _validate_length_limit, _validate_metric_name
 
         for key, value, timestamp, step in points:
             if key not in self.checked_keys:
                 _validate_metric_name(key)
+                _validate_length_limit("Metric name", MAX_ENTITY_KEY_LENGTH, key)
                 self.checked_keys.add(key)
             # MLflow's _validate_metric: a number (not a bool), a nonnegative timestamp, a step
             if isinstance(value, bool) or not isinstance(value, Number):
                 raise MlflowException(f"metric {key!r}: value {value!r} is not a number", INVALID_PARAMETER_VALUE)
-            if not isinstance(timestamp, Number) or timestamp < 0:
+            # (stricter than MLflow on one point: a timestamp or step must be a whole number)
+            if not _whole(timestamp) or timestamp < 0:
                 raise MlflowException(f"metric {key!r}: timestamp {timestamp!r} is not a nonnegative integer",
                                       INVALID_PARAMETER_VALUE)
-            if not isinstance(step, Number):
+            if not _whole(step):
                 raise MlflowException(f"metric {key!r}: step {step!r} is not an integer", INVALID_PARAMETER_VALUE)
             timestamp, step = int(timestamp), int(step)
             is_nan, stored = _sanitize(float(value))

@@ -194,8 +194,8 @@ def _points(op: Op) -> int:
 def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
     """first and the metric and tag writes already waiting behind it, as one metrics write
     (one transaction instead of one per run and mark, up to MERGE_POINTS points) followed by
-    the tags, one write a run (a later value of a tag replaces an earlier one); and the first
-    other message read, to apply next.
+    the tags, one write a run in the order of each run's last tag write (a later value of a
+    tag replaces an earlier one); and the first other message read, to apply next.
 
     Only metrics move ahead of tags: a tag never claims that MLflow lacks a metric, and the
     one that claims it holds them (the committed update) then comes after all of them."""
@@ -206,7 +206,9 @@ def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
         except queue.Empty:
             break
         if isinstance(message, SetTags):
-            tags.setdefault(message.key, {}).update(message.tags)
+            # In the order of each run's last tag write: the committed update, written with
+            # the last of them, stays after every tag that came before it.
+            tags[message.key] = {**tags.pop(message.key, {}), **message.tags}
             continue
         if not isinstance(message, (LogMetrics, LogMetricsMany)) or points + _points(message) > MERGE_POINTS:
             held = message

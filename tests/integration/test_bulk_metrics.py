@@ -70,17 +70,25 @@ def compare(uri: str, engine_uri: str) -> None:
     exp = client.create_experiment("bulk")
     by_mlflow = client.create_run(exp).info.run_id
     by_bulk = client.create_run(exp).info.run_id
+    other_mlflow, other_bulk = client.create_run(exp).info.run_id, client.create_run(exp).info.run_id
     bulk = BulkMetrics.for_client(client)
     assert bulk is not None
     for batch in batches():
+        shifted = [(k, v + 1.0, ts + 7, step) for k, v, ts, step in reversed(batch)]
         client.log_batch(by_mlflow, metrics=[Metric(*m) for m in batch])
-        bulk.log(by_bulk, batch)
+        client.log_batch(other_mlflow, metrics=[Metric(*m) for m in shifted])
+        if len(batch) > 10:
+            bulk.log(by_bulk, batch)
+            bulk.log(other_bulk, shifted)
+        else:  # two runs in one transaction, as a merged write
+            bulk.log_many([(by_bulk, batch), (other_bulk, shifted)])
     engine = create_engine(engine_uri)
     try:
         for name in ("metrics", "latest_metrics"):
-            expected = table(engine, name, by_mlflow)
-            assert expected, name
-            assert table(engine, name, by_bulk) == expected, name
+            for mine, theirs in ((by_bulk, by_mlflow), (other_bulk, other_mlflow)):
+                expected = table(engine, name, theirs)
+                assert expected, name
+                assert table(engine, name, mine) == expected, name
     finally:
         engine.dispose()
     a, b = client.get_run(by_mlflow).data.metrics, client.get_run(by_bulk).data.metrics
@@ -99,7 +107,8 @@ def compare(uri: str, engine_uri: str) -> None:
     with pytest.raises(MlflowException) as deleted:
         bulk.log(by_bulk, [("x", 1.0, TS, 0)])
     assert deleted.value.error_code == "INVALID_PARAMETER_VALUE"
-    for bad in [("x", "1", TS, 0), ("x", True, TS, 0), ("x", 1.0, -1, 0), ("bad/../key", 1.0, TS, 0)]:
+    for bad in [("x", "1", TS, 0), ("x", True, TS, 0), ("x", 1.0, -1, 0), ("bad/../key", 1.0, TS, 0),
+                ("k" * 251, 1.0, TS, 0), ("x", 1.0, TS, 0.5), ("x", 1.0, float("inf"), 0)]:
         with pytest.raises(MlflowException):
             bulk.log(by_mlflow, [bad])
 
@@ -159,8 +168,9 @@ def test_one_transaction_for_many_runs_fails_whole(tmp_path):
 
 
 def test_writer_process_merges_waiting_metrics(tmp_path):
-    """A real writer process given many small metric writes at once (queued while it starts,
-    so it merges them) writes all of them, and the tags behind them after them."""
+    """A real writer process given many small metric and tag writes at once (queued while it
+    starts, so it merges them: _merge_waiting's own test below) writes all of them, each tag's
+    last value, and the tag written after them last."""
     uri = f"sqlite:///{tmp_path / 'mlflow.db'}"
     writer = TrackingWriter(uri)
     try:
@@ -199,3 +209,10 @@ def test_merge_waiting_moves_only_metrics_ahead_of_tags():
     assert isinstance(ops[0], LogMetricsMany) and [p.key for p in ops[0].parts] == ["rep0", "rep1", "rep0"]
     assert ops[1:] == [SetTags("set", {"c": "2", "d": "x"})]
     assert held == waiting[4] and inbox.qsize() == 1
+
+    # Tags come in the order of each run's last tag write: the committed update stays last.
+    for op in [SetTags("set", {"committed": "1"}), SetTags("rep0", {"x": "y"}), SetTags("set", {"committed": "2"})]:
+        inbox.put(op)
+    inbox.get()  # the EndRun's follower from above
+    ops, held = _merge_waiting(LogMetrics("rep0", [("x", 0.0, TS, 5)]), inbox)
+    assert ops[1:] == [SetTags("rep0", {"x": "y"}), SetTags("set", {"committed": "2"})] and held is None
