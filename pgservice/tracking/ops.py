@@ -170,6 +170,13 @@ class LogMetrics(Op):
     def apply(self, store: RunStore) -> None:
         store.log_metrics([(store.runs[self.key], self.metrics)])
 
+    @property
+    def parts(self) -> list[LogMetrics]:  # as LogMetricsMany's: what merge_metrics joins
+        return [self]
+
+    def points(self) -> int:
+        return len(self.metrics)
+
 
 @dataclass
 class LogMetricsMany(Op):
@@ -187,23 +194,24 @@ class LogMetricsMany(Op):
 
 
 MERGE_POINTS = 20_000  # at most this many points in one merged write
+METRIC_OPS = (LogMetrics, LogMetricsMany)
 
 
 def merge_metrics(ops: list[Op]) -> list[Op]:
     """The ops in order, each run of consecutive LogMetrics / LogMetricsMany (up to
-    MERGE_POINTS points) as one LogMetricsMany: what they write, and its order, is unchanged."""
+    MERGE_POINTS points) as one LogMetricsMany: what they write, and its order, is unchanged.
+    The ops given are not changed."""
     out: list[Op] = []
     for op in ops:
-        parts = [op] if isinstance(op, LogMetrics) else op.parts if isinstance(op, LogMetricsMany) else None
         last = out[-1] if out else None
-        if parts is None:
+        if not isinstance(op, METRIC_OPS):
             out.append(op)
-        elif isinstance(last, LogMetricsMany) and last.points() + sum(len(p.metrics) for p in parts) <= MERGE_POINTS:
-            last.parts.extend(parts)
-        elif isinstance(last, LogMetrics) and len(last.metrics) + sum(len(p.metrics) for p in parts) <= MERGE_POINTS:
-            out[-1] = LogMetricsMany([last, *parts])
+        elif isinstance(last, METRIC_OPS) and last.points() + op.points() <= MERGE_POINTS:
+            if isinstance(last, LogMetrics):
+                last = out[-1] = LogMetricsMany([last])
+            last.parts.extend(op.parts)
         else:
-            out.append(LogMetricsMany(list(parts)) if isinstance(op, LogMetricsMany) else op)
+            out.append(LogMetricsMany(list(op.parts)) if isinstance(op, LogMetricsMany) else op)
     return out
 
 

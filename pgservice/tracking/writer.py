@@ -22,7 +22,7 @@ import queue
 import time
 from dataclasses import dataclass, field
 
-from pgservice.tracking.ops import MERGE_POINTS, LogMetrics, LogMetricsMany, Op, RunStore, SetTags, merge_metrics
+from pgservice.tracking.ops import MERGE_POINTS, METRIC_OPS, Op, RunStore, SetTags, merge_metrics
 from pgservice.tracking.retry import RetryingApplier, default_retry_seconds
 
 
@@ -185,12 +185,6 @@ class TrackingWriter:
 PROFILE_ENV = "PGSERVICE_WRITER_PROFILE"
 
 
-def _points(op: Op) -> int:
-    if isinstance(op, LogMetricsMany):
-        return op.points()
-    return len(op.metrics) if isinstance(op, LogMetrics) else 0
-
-
 def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
     """first and the metric and tag writes already waiting behind it, as one metrics write
     (one transaction instead of one per run and mark, up to MERGE_POINTS points) followed by
@@ -199,7 +193,7 @@ def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
 
     Only metrics move ahead of tags: a tag never claims that MLflow lacks a metric, and the
     one that claims it holds them (the committed update) then comes after all of them."""
-    metrics, tags, held, points = [first], {}, None, _points(first)
+    metrics, tags, held, points = [first], {}, None, first.points()
     while True:
         try:
             message = inbox.get_nowait()
@@ -210,13 +204,12 @@ def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
             # the last of them, stays after every tag that came before it.
             tags[message.key] = {**tags.pop(message.key, {}), **message.tags}
             continue
-        if not isinstance(message, (LogMetrics, LogMetricsMany)) or points + _points(message) > MERGE_POINTS:
+        if not isinstance(message, METRIC_OPS) or points + message.points() > MERGE_POINTS:
             held = message
             break
         metrics.append(message)
-        points += _points(message)
-    out = merge_metrics(metrics) if len(metrics) > 1 else metrics
-    return out + [SetTags(key, values) for key, values in tags.items()], held
+        points += message.points()
+    return merge_metrics(metrics) + [SetTags(key, values) for key, values in tags.items()], held
 
 
 def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float) -> None:
@@ -230,9 +223,9 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
     path = os.path.join(profile_dir, f"writer-{os.getpid()}.prof")
     last = [time.monotonic()]
 
-    def dump(force: bool = False) -> None:
+    def dump() -> None:
         # Also every 10 s: a sweep's worker (and its writer) may be killed, not stopped.
-        if force or time.monotonic() - last[0] >= 10.0:
+        if time.monotonic() - last[0] >= 10.0:
             profiler.dump_stats(path)  # (it disables the profiler)
             profiler.enable()
             last[0] = time.monotonic()
@@ -269,7 +262,7 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
                 if os.getppid() != parent_pid:
                     return  # the trainer is gone: nothing more will come
                 continue
-        if isinstance(message, (LogMetrics, LogMetricsMany)):
+        if isinstance(message, METRIC_OPS):
             merged, held = _merge_waiting(message, inbox)
             for op in merged:
                 applier.apply(op)
