@@ -88,8 +88,8 @@ def train(
     experiment = experiment_name(experiment) if experiment is not None else default_experiment("train", cfg.env)
     output = output_file(output)
 
+    from pgservice.engine.envs import check_env
     from pgservice.engine.resources import check_resources
-    from pgservice.engine.trainer import check_env
     from pgservice.tracking.store import check_reachable, resolve_tracking_uri
 
     env_info = check_env(cfg)
@@ -155,8 +155,8 @@ def tune(
 
     _quiet(verbose)
 
+    from pgservice.engine.envs import check_env
     from pgservice.engine.resources import machine_cpus
-    from pgservice.engine.trainer import check_env
     from pgservice.orchestration.ray_cluster import check_ray_address, init_ray
     from pgservice.orchestration.schedulers import check_resumed, check_scheduler, largest_budget, scheduler_fields
     from pgservice.orchestration.search import check_search

@@ -33,6 +33,7 @@ import numpy as np
 import torch
 from scipy.special import expit
 
+from pgservice.engine.envs import action_scale
 from pgservice.engine.losses import gaussian_log_prob, log_probs, noisy_log_probs
 from pgservice.engine.policy import NumpyPolicy, explore_probabilities, sample_actions, softmax_numpy
 
@@ -122,29 +123,12 @@ def distribution_for(env: Any, config: Any) -> ActionDistribution:
     """The distribution of an env's action space (env: envs.EnvInfo, config: TrainConfig).
 
     A Box's scale is half its range per dimension, or config.action_scale (one value for
-    every dimension, or one per dimension); an unbounded Box needs action_scale."""
-    from pgservice.engine.config import ConfigError
-
-    if not env.continuous:
-        if config.action_scale is not None or config.action_std != "annealed":
-            raise ConfigError(f"config: action_scale and action_std are for Box actions; {env.env_id} has Discrete "
-                              "actions")
+    every dimension, or one per dimension); an unbounded Box needs action_scale. The checks
+    are envs.action_scale's, which a command runs before it loads torch (envs.check_env)."""
+    scale = action_scale(env, config)
+    if scale is None:
         return Categorical(env.n_actions, env.action_start)
-    if config.log_prob != "clean":
-        raise ConfigError(f"config: log_prob: noisy is for Discrete actions; {env.env_id} has Box actions, whose "
-                          "log-probability is already the sampled action's")
     low, high = np.asarray(env.action_low, np.float64), np.asarray(env.action_high, np.float64)
-    if config.action_scale is not None:
-        scale = np.asarray(config.action_scale, np.float64)
-        if scale.size not in (1, low.size):
-            raise ConfigError(f"config: action_scale: {env.env_id} has {low.size} action dimensions; give one value or "
-                              f"{low.size} (got {scale.size})")
-        scale = np.broadcast_to(scale, low.shape).copy()
-    else:
-        if not (np.isfinite(low).all() and np.isfinite(high).all()):
-            raise ConfigError(f"config: action_scale: {env.env_id}'s Box action space is unbounded, so sigma has no unit: "
-                              "set action_scale (the preset's, or one value per dimension)")
-        scale = (high - low) / 2.0
     return DiagonalGaussian(low, high, scale, learned_std=config.action_std == "learned")
 
 

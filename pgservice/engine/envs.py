@@ -49,6 +49,42 @@ class EnvInfo:
         return self.action_kind == "box"
 
 
+def action_scale(env: EnvInfo, config) -> np.ndarray | None:
+    """A Box action's scale per dimension (None for Discrete actions), after checking that the
+    config's action settings fit the env's action space (config: TrainConfig).
+
+    The scale is half the Box's range per dimension, or config.action_scale (one value for
+    every dimension, or one per dimension); an unbounded Box needs action_scale. Kept free of
+    torch, so a command checks its env before it loads the engine's models."""
+    if not env.continuous:
+        if config.action_scale is not None or config.action_std != "annealed":
+            raise ConfigError(f"config: action_scale and action_std are for Box actions; {env.env_id} has Discrete "
+                              "actions")
+        return None
+    if config.log_prob != "clean":
+        raise ConfigError(f"config: log_prob: noisy is for Discrete actions; {env.env_id} has Box actions, whose "
+                          "log-probability is already the sampled action's")
+    low, high = np.asarray(env.action_low, np.float64), np.asarray(env.action_high, np.float64)
+    if config.action_scale is not None:
+        scale = np.asarray(config.action_scale, np.float64)
+        if scale.size not in (1, low.size):
+            raise ConfigError(f"config: action_scale: {env.env_id} has {low.size} action dimensions; give one value or "
+                              f"{low.size} (got {scale.size})")
+        return np.broadcast_to(scale, low.shape).copy()
+    if not (np.isfinite(low).all() and np.isfinite(high).all()):
+        raise ConfigError(f"config: action_scale: {env.env_id}'s Box action space is unbounded, so sigma has no unit: "
+                          "set action_scale (the preset's, or one value per dimension)")
+    return (high - low) / 2.0
+
+
+def check_env(config) -> EnvInfo:
+    """The env of a config (TrainConfig), checked before any work: it exists with usable
+    spaces, its backend is available, and a Box action's scale is known (action_scale)."""
+    info = describe_env(config.env, config.env_backend)
+    action_scale(info, config)
+    return info
+
+
 def _import_module(env_id: str) -> str:
     """Import the module of a 'module:EnvName-v0' id (it registers the env); the registered id."""
     if ":" not in env_id:

@@ -7,13 +7,15 @@ Tune's trial) implement Reporter.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 from typing import Protocol as TypingProtocol
 
 import numpy as np
-from torch import nn
 
 from pgservice.engine.results import RepetitionResult
+
+if TYPE_CHECKING:  # torch is imported by what trains, not by what only reads events
+    from torch import nn
 
 
 @dataclass

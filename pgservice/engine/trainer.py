@@ -38,14 +38,6 @@ from pgservice.engine.threads import limit_threads
 from pgservice.engine.update import UpdateRule, update
 
 
-def check_env(config: TrainConfig) -> EnvInfo:
-    """The env of a config, checked before any work: it exists with usable spaces, its backend
-    is available, and a Box action's scale is known (distributions.distribution_for)."""
-    info = describe_env(config.env, config.env_backend)
-    distribution_for(info, config)
-    return info
-
-
 def protocol_of(config: TrainConfig) -> Protocol:
     return Protocol(
         budget=config.budget,

@@ -64,7 +64,7 @@ def check_plan_resources(plan: AblationPlan, overrides: dict[str, Any], at_once:
     """Before an ablation starts: every variant's env exists with the right spaces and its
     trainer (`at_once` side by side, the most a local Ray runs together) fits this machine
     (check_resources; at_once None: the trials run on a cluster, only the envs are checked)."""
-    from pgservice.engine.trainer import check_env
+    from pgservice.engine.envs import check_env
 
     for variant in plan.variants:
         cfg = plan.config(variant, overrides)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pgservice.engine.trainer import FanOutReporter, Trainer
+from pgservice.engine.events import FanOutReporter
 from pgservice.orchestration.progress import progress
 from pgservice.orchestration.results import objective_of
 from pgservice.orchestration.space import SearchSpace, point_to_config
@@ -17,6 +17,8 @@ from pgservice.tracking.writer import TrackingWriter
 
 def confirm_winner(spec: SweepSpec, space: SearchSpace, best: dict[str, Any], n: int, console) -> dict[str, Any]:
     """Retrain the winning set on n fresh seeds (after the search's) and log it beside its score."""
+    from pgservice.engine.trainer import Trainer  # torch: only when a winner is retrained
+
     overrides = {**spec.trial_overrides(), "repetitions": n, "seed": spec.seed + spec.repetitions}
     config = point_to_config(space, best["params"], overrides)
     writer = TrackingWriter(spec.tracking_uri, retry_seconds=spec.tracking_retry_seconds)

@@ -176,7 +176,7 @@ def check_space_resources(space: SearchSpace, overrides: dict[str, Any], at_once
     largest trial (`at_once` side by side) and, with --confirm N, the winner retrained on N
     fresh seeds fit this machine (check_resources; at_once None: trials run elsewhere, on a
     cluster, and only the envs and seeds are checked); the confirm seeds must be valid."""
-    from pgservice.engine.trainer import check_env
+    from pgservice.engine.envs import check_env
 
     cfg = largest_config(space, overrides)
     envs = next((list(d.values) for d in space.dimensions if d.name == "env"), [cfg.env])

@@ -24,10 +24,10 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pgservice.engine.config import describe_values
-from pgservice.engine.trainer import FanOutReporter, Trainer
+from pgservice.engine.events import FanOutReporter
 from pgservice.orchestration.checkpoints import CHECKPOINT_FILE, checkpoint_directory, load_trial_state
 from pgservice.orchestration.fault_injection import FaultInjector
 from pgservice.orchestration.progress import episodes_trained, progress, standing_rows
@@ -38,6 +38,9 @@ from pgservice.strict_json import plain
 from pgservice.tracking.reporter import SET, MlflowReporter, now_ms
 from pgservice.tracking.schema import Kind, Metric, Tag
 from pgservice.tracking.writer import TrackingWriter
+
+if TYPE_CHECKING:  # the trainer (and torch) is imported where a trial opens, not by the driver
+    from pgservice.engine.trainer import Trainer
 
 _WRITERS: dict[str, TrackingWriter] = {}
 # How long a stopped trial may take to write what it holds and end its runs (see
@@ -168,6 +171,8 @@ class TrialAttempt:
         return self.outage_prior + self.writer.outage_seconds - self.outage_base
 
     def open(self) -> None:
+        from pgservice.engine.trainer import Trainer
+
         sweep, state = self.sweep, self.state
         if state is None:
             # A trial restarting without a checkpoint replaces any runs an earlier attempt left.

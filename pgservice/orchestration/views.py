@@ -13,8 +13,8 @@ from rich.live import Live
 from rich.table import Table
 
 from pgservice.engine.config import FIELD_LETTERS, TrainConfig
+from pgservice.engine.events import FinishEvent, UpdateEvent, ValidationEvent
 from pgservice.engine.results import RepetitionResult
-from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
 
 
 def output_console() -> Console:

@@ -24,8 +24,8 @@ from typing import Any
 import numpy as np
 
 from pgservice.engine.config import REPORT_ENV, TrainConfig
+from pgservice.engine.events import FinishEvent, UpdateEvent, ValidationEvent
 from pgservice.engine.results import validated_summary
-from pgservice.engine.trainer import FinishEvent, UpdateEvent, ValidationEvent
 from pgservice.tracking.artifacts import has_softmax, mlp_tensors
 from pgservice.tracking.ops import (
     METRIC_BATCH,

@@ -75,3 +75,26 @@ def test_the_rule_catches_a_wrong_import(tmp_path):
     bad.write_text("def f():\n    from pgservice.tracking.schema import Tag\n    import mlflow\n")
     assert _imports(bad) == ["pgservice.tracking.schema", "mlflow"]
     assert "tracking" not in ALLOWED["engine"] and ONLY_IN["mlflow"] != "engine"
+
+
+def test_a_sweep_s_driver_does_not_load_torch():
+    """What `tune` and `reproduce-ablation` run in the driver (flag and env checks, the sweep
+    and pipeline modules, Tune's trainable by reference) loads no torch: a bad flag is refused
+    in well under a second, and a sweep's driver does not pay torch's import (~2 s) that only
+    its trials need."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import pgservice.cli, pgservice.orchestration.sweep, pgservice.pipeline, pgservice.orchestration.ablation\n"
+        "from pgservice.engine.config import build_config\n"
+        "from pgservice.engine.envs import check_env\n"
+        "check_env(build_config({}))\n"
+        "check_env(build_config({'env': 'Pendulum-v1', 'criterion': -200, 'validation_threshold': -200}))\n"
+        "print(sorted(m for m in sys.modules if m == 'torch' or m.startswith('torch.')))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=PACKAGE.parent)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]", proc.stdout
