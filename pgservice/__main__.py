@@ -1,5 +1,5 @@
 """`python -m pgservice` is the `pgservice` command."""
 
-from pgservice.cli import main
+from pgservice.cli import run
 
-main()
+run()

@@ -413,7 +413,9 @@ def main() -> None:
     except TrackingError as err:  # MLflow could not take the writes (see README: reliability)
         print(f"{prefix}: error: {err}", file=sys.stderr)
         sys.exit(1)
-    except click_exceptions.NoArgsIsHelpError:
+    except click_exceptions.NoArgsIsHelpError as err:  # `pgservice` alone: its help, as --help prints it
+        if err.ctx is not None:
+            print(err.ctx.get_help())
         sys.exit(0)
     except click_exceptions.UsageError as err:
         message = " ".join(err.format_message().split())
@@ -429,5 +431,39 @@ def main() -> None:
         sys.exit(130)
 
 
+def run() -> None:
+    """The `pgservice` command: main(), then leave without tearing the interpreter down.
+
+    A sweep's driver holds ~4 000 modules (Ray, Tune, MLflow, pandas, SQLAlchemy); Python's
+    own teardown of them took ~2 s after the work was done. Everything that matters at exit
+    still runs first: non-daemon threads are joined and every atexit handler runs (Ray's
+    shutdown, multiprocessing's joins of its children and queues, logging's flush); only the
+    module teardown and final garbage collection are skipped. Bugs (any exception but
+    SystemExit) leave the ordinary way, with their traceback. main() itself stays callable
+    in-process (tests call it)."""
+    import atexit
+    import threading
+
+    try:
+        main()
+        code = 0
+    except SystemExit as err:
+        if err.code is None or isinstance(err.code, int):
+            code = err.code or 0
+        else:  # sys.exit("message"): Python prints it and exits 1
+            print(err.code, file=sys.stderr)
+            code = 1
+    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
+    if run_exitfuncs is None:  # not CPython: the ordinary exit
+        sys.exit(code)
+    for thread in threading.enumerate():
+        if thread is not threading.main_thread() and not thread.daemon:
+            thread.join()
+    run_exitfuncs()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    main()
+    run()
