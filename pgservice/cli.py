@@ -460,8 +460,11 @@ def run() -> None:
         if thread is not threading.main_thread() and not thread.daemon:
             thread.join()
     run_exitfuncs()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe (`| head`) or stream: nothing more to say there
+            pass
     os._exit(code)
 
 
