@@ -10,10 +10,12 @@ from pathlib import Path
 
 from tests.conftest import REPO
 
+# A bare environment: the package from this checkout, nothing else that could change the exit.
+ENV = {"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"}
+
 
 def _run(code: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120,
-                          env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+    return subprocess.run([sys.executable, "-c", code], cwd=cwd, capture_output=True, text=True, timeout=120, env=ENV)
 
 
 def test_exit_handlers_and_threads_finish_before_the_process_ends(tmp_path):
@@ -47,6 +49,6 @@ def test_a_string_exit_and_a_bug_leave_as_python_would(tmp_path):
 
 def test_pgservice_alone_prints_its_help(tmp_path):
     proc = subprocess.run([sys.executable, "-m", "pgservice"], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=120, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"})
+                          timeout=120, env=ENV)
     assert proc.returncode == 0, proc.stderr
     assert "Usage: python -m pgservice" in proc.stdout and "tune" in proc.stdout and "reproduce-ablation" in proc.stdout
