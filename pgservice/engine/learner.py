@@ -1,7 +1,8 @@
 """A batched network with the optimiser that trains it: the two travel together.
 
 A Learner is a BatchedMLP (R networks as [R, ...] tensors), its Adam (elementwise, so one
-Adam over the batch is R independent Adams) and, for a Gaussian actor with a learned std, a
+Adam over the batch is R independent Adams; engine/adam.py: torch's update, without the
+torch._dynamo import of torch.optim's class) and, for a Gaussian actor with a learned std, a
 state-independent log-std [R, 1, A]. Dropping finished repetitions (`keep`) and checkpoints
 (`state_dict`) take the optimiser state with the weights.
 """
@@ -14,6 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pgservice.engine.adam import Adam
 from pgservice.engine.policy import BatchedMLP
 
 
@@ -26,7 +28,7 @@ class Learner:
         if log_std is not None:
             init = torch.as_tensor(np.asarray(log_std, np.float32)).reshape(1, 1, -1)
             self.log_std = init.repeat(net.repetitions, 1, 1).requires_grad_()
-        self.opt = torch.optim.Adam(self.params, lr=self.lr)
+        self.opt = Adam(self.params, lr=self.lr)
 
     @property
     def params(self) -> list[torch.Tensor]:
@@ -43,7 +45,7 @@ class Learner:
         return self.net.module(row, softmax)
 
     def zero_grad(self) -> None:
-        self.opt.zero_grad(set_to_none=True)
+        self.opt.zero_grad()
 
     def step(self) -> None:
         self.opt.step()
@@ -66,7 +68,7 @@ class Learner:
         self.net.keep(rows)
         if self.log_std is not None:
             self.log_std = self.log_std.detach()[index].clone().requires_grad_()
-        self.opt = torch.optim.Adam(self.params, lr=self.lr)
+        self.opt = Adam(self.params, lr=self.lr)
         for p, st in zip(self.params, old_state):
             if st:
                 self.opt.state[p] = {
@@ -84,5 +86,5 @@ class Learner:
         self.net.replace(state["weights"])
         if state.get("log_std") is not None:
             self.log_std = state["log_std"].detach().clone().requires_grad_()
-        self.opt = torch.optim.Adam(self.params, lr=self.lr)
+        self.opt = Adam(self.params, lr=self.lr)
         self.opt.load_state_dict(state["opt"])
