@@ -83,6 +83,13 @@ class Trainer:
         self.rng = np.random.default_rng([config.seed, len(self.seeds), 0x5EED])
         self.pool = VectorEnvPool(config.env, info.backend, config.threads)
 
+    def architectures(self) -> list[tuple[tuple[int, ...], bool]]:
+        """(layer sizes, softmax) of the models a finished repetition hands over: actor, critic."""
+        out = [(self.actor.net.sizes, self.dist.softmax)]
+        if self.critic is not None:
+            out.append((self.critic.net.sizes, False))
+        return out
+
     # -- the loop -------------------------------------------------------------------------
     def run(self) -> list[RepetitionResult]:
         try:

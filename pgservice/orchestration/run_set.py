@@ -39,11 +39,11 @@ def run_set(
     writer = TrackingWriter(tracking_uri)
     tracker = MlflowReporter.start(writer, experiment, config, tags={Tag.COMMAND: command},
                                    log_models=log_models)
-    tracker.warm_up()
     live = LiveProgress(config) if progress else None
     reporter = FanOutReporter([tracker] + ([live] if live else []))
     try:
         trainer = Trainer(config, reporter, env_info=env_info)
+        tracker.warm_up(trainer.architectures())
         if live:
             with live:
                 results = trainer.run()

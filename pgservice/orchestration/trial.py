@@ -188,8 +188,8 @@ class TrialAttempt:
             # up); their ids are read at a report once the writer has got there (_known_runs).
             self.tracker.send()
             self.runs_asked = self.writer.ask()
-            self.tracker.warm_up()
             self.trainer = Trainer(self.config, FanOutReporter([self.tracker, self.episodes]))
+            self.tracker.warm_up(self.trainer.architectures())
         else:
             trainer = self.trainer = Trainer(self.config, None)
             trainer.load_state_dict(state["trainer"])
@@ -198,7 +198,7 @@ class TrialAttempt:
             tracker.resume(update=trainer.updates)
             trainer.reporter = FanOutReporter([tracker, self.episodes])
             tracker.set_tags(SET, {Tag.RESTORED: str(self.restores)})
-            tracker.warm_up()
+            tracker.warm_up(trainer.architectures())
         self.tracker.set_tags(SET, {Tag.NODE_ID: self.node_id})
 
     def train(self) -> None:

@@ -162,10 +162,12 @@ def _holds_parameters(program, module) -> bool:
             and not getattr(program, "constants", {}))
 
 
-def warm_up(models: bool = True) -> None:
-    """Import matplotlib's figure path and, with models, save a small MLP the way
-    log_torch_model does into a scratch directory: the first real model or figure of this
-    process then costs what the later ones do. Any failure is left to the real call."""
+def warm_up(models: bool = True, architectures: list | None = None) -> None:
+    """Import matplotlib's figure path and, with models, save an MLP the way log_torch_model
+    does into a scratch directory, one of each architecture given ((layer sizes, softmax),
+    the models the process will log; else a small one): the first real model or figure of
+    this process then costs what the later ones do (torch.export traces an architecture once
+    per process, _export_once). Any failure is left to the real call."""
     import shutil
     import tempfile
 
@@ -181,14 +183,17 @@ def warm_up(models: bool = True) -> None:
 
         from pgservice.engine.policy import export_mlp
 
-        tensors = [torch.zeros(2, 3), torch.zeros(1, 3), torch.zeros(3, 2), torch.zeros(1, 2)]
         scratch = tempfile.mkdtemp(prefix="pgservice-warm-")
         try:
-            with _export_once():
-                mlflow.pytorch.save_model(export_mlp(tensors, True), f"{scratch}/model",
-                                          input_example=np.zeros((8, 2), dtype=np.float32),
-                                          pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-                                          serialization_format="pt2")
+            for i, (sizes, softmax) in enumerate(architectures or [((2, 3, 2), True)]):
+                tensors = []
+                for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
+                    tensors += [torch.zeros(fan_in, fan_out), torch.zeros(1, fan_out)]
+                with _export_once():  # the example as log_torch_model's: 8 rows
+                    mlflow.pytorch.save_model(export_mlp(tensors, softmax), f"{scratch}/model{i}",
+                                              input_example=np.zeros((8, sizes[0]), dtype=np.float32),
+                                              pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+                                              serialization_format="pt2")
         finally:
             shutil.rmtree(scratch, ignore_errors=True)
     except Exception:  # noqa: BLE001 - a warm-up, not a write

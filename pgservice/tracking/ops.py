@@ -274,11 +274,12 @@ class WarmUp(Op):
 
     label: ClassVar[str] = "warm-up"
     models: bool = True
+    architectures: list | None = None  # (layer sizes, softmax) of the models to come
 
     def apply(self, store: RunStore) -> None:
         from pgservice.tracking.artifacts import warm_up
 
-        warm_up(self.models)
+        warm_up(self.models, self.architectures)
 
 
 @dataclass

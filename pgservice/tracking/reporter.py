@@ -129,11 +129,12 @@ class MlflowReporter:
                 writer.send(AdoptRun(key, runs[key]))
         return rep
 
-    def warm_up(self) -> None:
+    def warm_up(self, architectures: list | None = None) -> None:
         """Once per writer, after the runs are opened: the writer loads what models and
-        figures need while it is idle, so the first costs no more than the next (WarmUp)."""
+        figures need while it is idle, so the first costs no more than the next (WarmUp);
+        architectures: (layer sizes, softmax) of the models it will log."""
         if not getattr(self.writer, "warmed_up", False):
-            self.writer.send(WarmUp(models=self.log_models))
+            self.writer.send(WarmUp(models=self.log_models, architectures=architectures))
             self.writer.warmed_up = True
 
     def resume(self, update: int) -> None:

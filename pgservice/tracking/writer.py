@@ -270,7 +270,13 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
         if isinstance(message, _Stop):
             outbox.put(WriterState(None, dict(store.runs), list(applier.errors), stopped=True,
                                    experiments=dict(store.experiments)))
-            return
+            # Leave once the answer is through the pipe, without Python's teardown of
+            # MLflow, SQLAlchemy and torch (~2 s the trainer's close() would wait for).
+            if tick is not None:
+                return  # profiled: the profile is written on the way out
+            outbox.close()
+            outbox.join_thread()
+            os._exit(0)
         if isinstance(message, _Barrier):
             outbox.put(WriterState(message.token, dict(store.runs), list(applier.errors), dict(store.adopted_tags),
                                    dict(store.latest_steps), applier.outage_seconds,

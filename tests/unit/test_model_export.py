@@ -56,6 +56,30 @@ def test_every_logged_model_replays_its_own_weights(store):
                 np.testing.assert_allclose(loaded(x).numpy(), source(x).numpy(), rtol=1e-6, atol=1e-6)
 
 
+def test_the_warm_up_traces_the_architectures_to_come(store, monkeypatch):
+    """WarmUp names the models' architectures (Trainer.architectures): the first real model
+    of each is not traced again, and holds its own weights, not the warm-up's zeros."""
+    from pgservice.engine.policy import export_mlp
+    from pgservice.tracking import artifacts
+
+    uri, experiment_id = store
+    artifacts._PROGRAMS.clear()
+    artifacts.warm_up(True, [((4, 64, 2), True), ((4, 64, 1), False)])
+    assert len(artifacts._PROGRAMS) == 2
+    real, traced = torch.export.export, []
+    monkeypatch.setattr(torch.export, "export", lambda *a, **k: traced.append(1) or real(*a, **k))
+    client = mlflow.MlflowClient(uri)
+    mlflow.set_tracking_uri(uri)
+    x = torch.as_tensor(np.random.default_rng(1).normal(size=(6, 4)).astype(np.float32))
+    for seed, sizes, softmax in [(10, (4, 64, 2), True), (11, (4, 64, 1), False)]:
+        tensors = _mlp(seed, sizes)
+        model_uri = artifacts.log_torch_model(uri, client.create_run(experiment_id).info.run_id, "m", tensors, softmax)
+        with torch.no_grad():
+            np.testing.assert_allclose(mlflow.pytorch.load_model(model_uri)(x).numpy(),
+                                       export_mlp(tensors, softmax)(x).numpy(), rtol=1e-6, atol=1e-6)
+    assert traced == []
+
+
 def test_writer_answers_an_ask_without_being_waited_for(store):
     from pgservice.tracking.ops import CreateRun
     from pgservice.tracking.writer import TrackingWriter
