@@ -17,6 +17,12 @@ from pgservice.engine.config import ConfigError, one_line
 # docker/compose.yaml).
 WORKER_PRELOAD = ("torch", "gymnasium", "pgservice.engine.trainer", "pgservice.orchestration.trial")
 
+# A local Ray's settings. Ray starts one worker per CPU when the first driver connects
+# ("prestart"), with the default runtime env; Tune's trial actors carry their own
+# (env_vars), so those workers are never used: they import WORKER_PRELOAD, competing for
+# the CPUs with the workers the trials do use, and are killed idle a second later. Off.
+LOCAL_SYSTEM_CONFIG = {"preload_python_modules": list(WORKER_PRELOAD), "prestart_worker_first_driver": False}
+
 
 def check_ray_address(address: str | None) -> None:
     """Fail fast (one line, exit 2) when a given Ray address does not answer."""
@@ -86,7 +92,7 @@ def _init_ray(address: str | None) -> None:
         # address="local": a new Ray of its own, even when a `ray start` cluster runs on this
         # machine (ray.init() without an address would join that one, and refuse num_cpus).
         ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
-                 _system_config={"preload_python_modules": list(WORKER_PRELOAD)}, **kwargs)
+                 _system_config=LOCAL_SYSTEM_CONFIG, **kwargs)
 
 
 def shutdown_ray() -> None:

@@ -254,18 +254,21 @@ from pgservice.orchestration.ray_cluster import WORKER_PRELOAD, init_ray, shutdo
 
 init_ray(None)
 
-@ray.remote(num_cpus=1)
+# Tune's trial actors carry a runtime env of their own (env_vars), unlike Ray's default workers
+@ray.remote(num_cpus=1, runtime_env={"env_vars": {"PL_DISABLE_FORK": "1"}})
 class Probe:
     def __init__(self):
         self.found = [m in sys.modules for m in WORKER_PRELOAD]  # before the actor imports anything
 
     def found_before(self):
-        return self.found
+        return self.found, os.getpid()
 
 probes = [Probe.remote() for _ in range(2)]
-found = ray.get([p.found_before.remote() for p in probes])
+found, probe_pids = zip(*ray.get([p.found_before.remote() for p in probes]))
 node = ray._private.worker._global_node
 pids = [info.process.pid for infos in node.all_processes.values() for info in infos]
+with open(os.path.join(node.get_logs_dir_path(), "raylet.out")) as log:
+    started = sorted(int(line.split(" pid ")[1].split()[0]) for line in log if "Started worker process" in line)
 shutdown_ray()
 alive = []
 for pid in pids:
@@ -274,11 +277,13 @@ for pid in pids:
         alive.append(pid)
     except ProcessLookupError:
         pass
-print(json.dumps({"found": found, "pids": len(pids), "alive": alive, "initialized": ray.is_initialized()}))
+print(json.dumps({"found": found, "pids": len(pids), "alive": alive, "initialized": ray.is_initialized(),
+                  "workers_started": started, "probe_pids": sorted(probe_pids)}))
 """
 
 
-def test_a_local_ray_s_workers_import_what_a_trial_needs_first_and_shutdown_leaves_nothing(tmp_path):
+def test_a_local_ray_s_workers_import_what_a_trial_needs_first_none_is_wasted_and_shutdown_leaves_nothing(
+        tmp_path):
     proc = subprocess.run([sys.executable, "-c", LOCAL_RAY_SCRIPT], cwd=tmp_path, capture_output=True, text=True,
                           timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
     assert proc.returncode == 0, proc.stderr[-3000:]
@@ -286,4 +291,7 @@ def test_a_local_ray_s_workers_import_what_a_trial_needs_first_and_shutdown_leav
     from pgservice.orchestration.ray_cluster import WORKER_PRELOAD
 
     assert result["found"] == [[True] * len(WORKER_PRELOAD)] * 2  # torch, gymnasium, the trainer, the trial
+    # Only the workers the actors run in were started (Ray's prestart for the first driver is
+    # off: its workers, of the default runtime env, would import torch and be killed unused).
+    assert result["workers_started"] == result["probe_pids"]
     assert result["pids"] >= 4 and result["alive"] == [] and result["initialized"] is False
