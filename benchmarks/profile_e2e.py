@@ -142,8 +142,31 @@ def sweep(args) -> dict:
     first = min((t["began_s"] for t in trials), default=float("nan"))
     print(f"wall {wall:.1f} s; first trial began at {first:.1f} s; engine share of trial-slot time "
           f"{100 * share:.1f} % ({concurrent} at a time)")
+    slots = slot_seconds(trials, wall, concurrent)
+    print("trial-slot seconds (began/ended from Tune's whole-second timestamps: each +-1 s):")
+    for part, seconds in slots.items():
+        print(f"  {part:<52} {seconds:8.1f}  {100 * seconds / slots['all slots (wall x trials at a time)']:5.1f} %")
     return {"benchmark": "profile_e2e sweep", "algo": args.algo, "wall_seconds": round(wall, 2),
-            "first_trial_began_s": first, "concurrent": concurrent, "engine_share": round(share, 4), "trials": trials}
+            "first_trial_began_s": first, "concurrent": concurrent, "engine_share": round(share, 4),
+            "slot_seconds": {k: round(v, 2) for k, v in slots.items()}, "trials": trials}
+
+
+def slot_seconds(trials: list[dict], wall: float, concurrent: int) -> dict[str, float]:
+    """Where the trial slots' time went: the trainers, the trials' own time outside them, and
+    the time no trial held a slot: before the first trials began (Ray's and the driver's
+    start), after the last ones ended (the tail, one slot idle while the last trial runs,
+    and the driver's end), and between trials."""
+    total = wall * concurrent
+    began = sorted(t["began_s"] for t in trials)
+    ended = sorted(t["began_s"] + t["total_s"] for t in trials)
+    before = sum(min(b, wall) for b in began[:concurrent])
+    after = sum(max(0.0, wall - e) for e in ended[-concurrent:])
+    engine = sum(t["trainer_s"] for t in trials)
+    inside = sum(t["total_s"] for t in trials)
+    return {"all slots (wall x trials at a time)": total, "trainers (engine)": engine,
+            "in trials, outside the trainer": inside - engine, "before the first trials": before,
+            "after the last trials (tail and the driver's end)": after,
+            "between trials": total - inside - before - after}
 
 
 def main() -> None:
