@@ -17,11 +17,21 @@ from pgservice.engine.config import ConfigError, one_line
 # docker/compose.yaml).
 WORKER_PRELOAD = ("torch", "gymnasium", "pgservice.engine.trainer", "pgservice.orchestration.trial")
 
-# A local Ray's settings. Ray starts one worker per CPU when the first driver connects
-# ("prestart"), with the default runtime env; Tune's trial actors carry their own
-# (env_vars), so those workers are never used: they import WORKER_PRELOAD, competing for
-# the CPUs with the workers the trials do use, and are killed idle a second later. Off.
-LOCAL_SYSTEM_CONFIG = {"preload_python_modules": list(WORKER_PRELOAD), "prestart_worker_first_driver": False}
+# A local Ray's settings. Ray starts a worker per CPU as the driver connects ("prestart"),
+# which the trials then run in (trials_in_prestarted_workers). An idle worker is killed after
+# a second when more are idle than the CPUs not reserved, and Tune reserves its trials' CPUs
+# (placement groups) before it creates their actors: the prestarted workers, idle since they
+# started, were killed then and new ones started in their place. A minute instead.
+LOCAL_SYSTEM_CONFIG = {"preload_python_modules": list(WORKER_PRELOAD), "idle_worker_killing_time_threshold_ms": 60_000}
+
+# What Tune puts in its trial actors' runtime env by default (ray.tune.execution.class_cache:
+# DEFAULT_ENV_VARS). A local Ray's processes inherit the driver's environment: set here before
+# ray.init, every worker has it (see trials_in_prestarted_workers).
+TUNE_DEFAULT_ENV = {"PL_DISABLE_FORK": "1"}
+
+# The local Ray of pgservice's own this process started: its GCS address, and the driver's
+# environment at its ray.init (what that Ray's workers have).
+_LOCAL_RAY: tuple[str, dict[str, str]] | None = None
 
 
 def check_ray_address(address: str | None) -> None:
@@ -91,8 +101,59 @@ def _init_ray(address: str | None) -> None:
     else:
         # address="local": a new Ray of its own, even when a `ray start` cluster runs on this
         # machine (ray.init() without an address would join that one, and refuse num_cpus).
+        global _LOCAL_RAY
+        for key, value in TUNE_DEFAULT_ENV.items():
+            os.environ.setdefault(key, value)
         ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
                  _system_config=LOCAL_SYSTEM_CONFIG, **kwargs)
+        _LOCAL_RAY = (ray.get_runtime_context().gcs_address, dict(os.environ))
+
+
+def _local_ray_env() -> dict[str, str] | None:
+    """The driver's environment at ray.init, if the Ray this process is connected to is the
+    local one init_ray started; else None."""
+    import ray
+
+    if _LOCAL_RAY is None or not ray.is_initialized() or ray.get_runtime_context().gcs_address != _LOCAL_RAY[0]:
+        return None
+    return _LOCAL_RAY[1]
+
+
+@contextmanager
+def trials_in_prestarted_workers() -> Iterator[bool]:
+    """While Tune runs trials on a local Ray of pgservice's own: the trial actors without a
+    runtime env of their own, so they run in the workers Ray starts (and has import
+    WORKER_PRELOAD) as the driver connects, ~1.5 s before Tune asks for them.
+
+    Tune gives each trial actor `runtime_env={"env_vars": ...}`: its DEFAULT_ENV_VARS and the
+    driver's values of ENV_VARS_TO_PROPAGATE. Ray starts workers for that runtime env anew
+    (a worker of the default env is never handed to it), and Ray's own prestarted workers,
+    which imported torch beside them, are killed idle. On a local Ray every worker inherits
+    the environment the driver had at ray.init, so those variables are already there with
+    the same values: only then (checked here, variable by variable) Tune is told to pass
+    none, for the duration. Otherwise (a joined cluster, a value changed since ray.init, or a
+    Tune whose class cache is not as read here), Tune's own runtime env is kept. Yields
+    whether the trials run in the prestarted workers."""
+    env = _local_ray_env()
+    try:
+        from ray.tune.execution import class_cache
+        defaults, propagate = class_cache.DEFAULT_ENV_VARS, class_cache.ENV_VARS_TO_PROPAGATE
+        passed = {**defaults, **{k: os.environ[k] for k in propagate if k in os.environ}}
+    except (ImportError, AttributeError, TypeError):
+        env = None
+    if env is not None:
+        inherited = all(env.get(k) == v for k, v in passed.items())
+        unset_since = any(k in env and k not in os.environ for k in propagate)
+        if not inherited or unset_since:
+            env = None
+    if env is None:
+        yield False
+        return
+    class_cache.DEFAULT_ENV_VARS, class_cache.ENV_VARS_TO_PROPAGATE = {}, frozenset()
+    try:
+        yield True
+    finally:
+        class_cache.DEFAULT_ENV_VARS, class_cache.ENV_VARS_TO_PROPAGATE = defaults, propagate
 
 
 def shutdown_ray() -> None:

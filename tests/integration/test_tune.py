@@ -248,23 +248,25 @@ def test_trials_keep_tune_s_json_and_csv_results_and_no_tensorboard_files(random
 
 
 LOCAL_RAY_SCRIPT = """
-import json, os, sys
+import json, os, sys, tempfile, time
 import ray
-from pgservice.orchestration.ray_cluster import WORKER_PRELOAD, init_ray, shutdown_ray
+from ray import tune
+from pgservice.orchestration.ray_cluster import WORKER_PRELOAD, init_ray, shutdown_ray, trials_in_prestarted_workers
 
+os.environ["AWS_SESSION_TOKEN"] = "pgservice-probe"  # one Tune passes on to its trials
 init_ray(None)
 
-# Tune's trial actors carry a runtime env of their own (env_vars), unlike Ray's default workers
-@ray.remote(num_cpus=1, runtime_env={"env_vars": {"PL_DISABLE_FORK": "1"}})
-class Probe:
-    def __init__(self):
-        self.found = [m in sys.modules for m in WORKER_PRELOAD]  # before the actor imports anything
+def trial(config):
+    found = [m in sys.modules for m in WORKER_PRELOAD]  # before the trial imports anything
+    time.sleep(3)  # the two trials at once, each in an actor of its own
+    tune.report({"pid": os.getpid(), "found": found, "pl": os.environ.get("PL_DISABLE_FORK"),
+                 "aws": os.environ.get("AWS_SESSION_TOKEN")})
 
-    def found_before(self):
-        return self.found, os.getpid()
-
-probes = [Probe.remote() for _ in range(2)]
-found, probe_pids = zip(*ray.get([p.found_before.remote() for p in probes]))
+with trials_in_prestarted_workers() as applied:
+    grid = tune.Tuner(tune.with_resources(trial, {"cpu": 1}), param_space={"i": tune.grid_search([0, 1])},
+                      tune_config=tune.TuneConfig(reuse_actors=True),
+                      run_config=tune.RunConfig(storage_path=tempfile.mkdtemp(), verbose=0)).fit()
+results = [r.metrics for r in grid]
 node = ray._private.worker._global_node
 pids = [info.process.pid for infos in node.all_processes.values() for info in infos]
 with open(os.path.join(node.get_logs_dir_path(), "raylet.out")) as log:
@@ -277,21 +279,27 @@ for pid in pids:
         alive.append(pid)
     except ProcessLookupError:
         pass
-print(json.dumps({"found": found, "pids": len(pids), "alive": alive, "initialized": ray.is_initialized(),
-                  "workers_started": started, "probe_pids": sorted(probe_pids)}))
+print(json.dumps({"applied": applied, "found": [r["found"] for r in results], "pids": len(pids), "alive": alive,
+                  "initialized": ray.is_initialized(), "workers_started": started,
+                  "trial_pids": sorted({r["pid"] for r in results}), "pl": [r["pl"] for r in results],
+                  "aws": [r["aws"] for r in results]}))
 """
 
 
-def test_a_local_ray_s_workers_import_what_a_trial_needs_first_none_is_wasted_and_shutdown_leaves_nothing(
+def test_a_local_ray_s_trials_run_in_its_first_workers_which_import_what_a_trial_needs_and_shutdown_leaves_nothing(
         tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "PL_DISABLE_FORK"}
     proc = subprocess.run([sys.executable, "-c", LOCAL_RAY_SCRIPT], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0"})
+                          timeout=300, env={**env, "RAY_USAGE_STATS_ENABLED": "0"})
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
     from pgservice.orchestration.ray_cluster import WORKER_PRELOAD
 
     assert result["found"] == [[True] * len(WORKER_PRELOAD)] * 2  # torch, gymnasium, the trainer, the trial
-    # Only the workers the actors run in were started (Ray's prestart for the first driver is
-    # off: its workers, of the default runtime env, would import torch and be killed unused).
-    assert result["workers_started"] == result["probe_pids"]
+    # The two trials ran in the two workers Ray started as the driver connected, and no other
+    # worker was started (Tune's own runtime env would have had two more started for them,
+    # the first two importing torch for nothing); they still have what Tune passes its trials.
+    assert result["applied"] is True
+    assert result["workers_started"] == result["trial_pids"] and len(result["trial_pids"]) == 2
+    assert result["pl"] == ["1", "1"] and result["aws"] == ["pgservice-probe"] * 2
     assert result["pids"] >= 4 and result["alive"] == [] and result["initialized"] is False
