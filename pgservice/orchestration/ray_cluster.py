@@ -104,9 +104,10 @@ def _init_ray(address: str | None) -> None:
         global _LOCAL_RAY
         for key, value in TUNE_DEFAULT_ENV.items():
             os.environ.setdefault(key, value)
+        inherited = dict(os.environ)  # what Ray's processes, spawned by ray.init, start with
         ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
                  _system_config=LOCAL_SYSTEM_CONFIG, **kwargs)
-        _LOCAL_RAY = (ray.get_runtime_context().gcs_address, dict(os.environ))
+        _LOCAL_RAY = (ray.get_runtime_context().gcs_address, inherited)
 
 
 def _local_ray_env() -> dict[str, str] | None:
