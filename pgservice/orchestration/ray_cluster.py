@@ -178,6 +178,8 @@ def shutdown_ray() -> None:
     except (ImportError, AttributeError):  # another Ray: its own shutdown, waits and all
         pass
     ray.shutdown()
+    global _LOCAL_RAY
+    _LOCAL_RAY = None
 
 
 def cluster_cpus() -> int:

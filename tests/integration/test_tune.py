@@ -270,7 +270,7 @@ results = [r.metrics for r in grid]
 node = ray._private.worker._global_node
 pids = [info.process.pid for infos in node.all_processes.values() for info in infos]
 with open(os.path.join(node.get_logs_dir_path(), "raylet.out")) as log:
-    started = sorted(int(line.split(" pid ")[1].split()[0]) for line in log if "Started worker process" in line)
+    started = [int(line.split(" pid ")[1].split()[0]) for line in log if "Started worker process" in line]
 shutdown_ray()
 alive = []
 for pid in pids:
@@ -280,7 +280,7 @@ for pid in pids:
     except ProcessLookupError:
         pass
 print(json.dumps({"applied": applied, "found": [r["found"] for r in results], "pids": len(pids), "alive": alive,
-                  "initialized": ray.is_initialized(), "workers_started": started,
+                  "initialized": ray.is_initialized(), "workers_started": started, "cpus": os.cpu_count(),
                   "trial_pids": sorted({r["pid"] for r in results}), "pl": [r["pl"] for r in results],
                   "aws": [r["aws"] for r in results]}))
 """
@@ -296,10 +296,12 @@ def test_a_local_ray_s_trials_run_in_its_first_workers_which_import_what_a_trial
     from pgservice.orchestration.ray_cluster import WORKER_PRELOAD
 
     assert result["found"] == [[True] * len(WORKER_PRELOAD)] * 2  # torch, gymnasium, the trainer, the trial
-    # The two trials ran in the two workers Ray started as the driver connected, and no other
-    # worker was started (Tune's own runtime env would have had two more started for them,
-    # the first two importing torch for nothing); they still have what Tune passes its trials.
+    # The trials ran in the workers Ray started as the driver connected (one per CPU), and no
+    # other worker was started (Tune's own runtime env would have had more started for them,
+    # the first ones importing torch for nothing); they still have what Tune passes its trials.
     assert result["applied"] is True
-    assert result["workers_started"] == result["trial_pids"] and len(result["trial_pids"]) == 2
+    assert len(result["workers_started"]) == result["cpus"]
+    assert set(result["trial_pids"]) <= set(result["workers_started"])
+    assert len(result["trial_pids"]) == min(2, result["cpus"])
     assert result["pl"] == ["1", "1"] and result["aws"] == ["pgservice-probe"] * 2
     assert result["pids"] >= 4 and result["alive"] == [] and result["initialized"] is False
