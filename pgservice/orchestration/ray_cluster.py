@@ -142,12 +142,8 @@ def trials_in_prestarted_workers() -> Iterator[bool]:
         passed = {**defaults, **{k: os.environ[k] for k in propagate if k in os.environ}}
     except (ImportError, AttributeError, TypeError):
         env = None
-    if env is not None:
-        inherited = all(env.get(k) == v for k, v in passed.items())
-        unset_since = any(k in env and k not in os.environ for k in propagate)
-        if not inherited or unset_since:
-            env = None
-    if env is None:
+    if env is None or any(env.get(k) != v for k, v in passed.items()) or any(
+            k in env and k not in os.environ for k in propagate):  # a variable unset since ray.init
         yield False
         return
     class_cache.DEFAULT_ENV_VARS, class_cache.ENV_VARS_TO_PROPAGATE = {}, frozenset()
