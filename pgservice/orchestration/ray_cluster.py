@@ -29,6 +29,14 @@ LOCAL_SYSTEM_CONFIG = {"preload_python_modules": list(WORKER_PRELOAD), "idle_wor
 # ray.init, every worker has it (see trials_in_prestarted_workers).
 TUNE_DEFAULT_ENV = {"PL_DISABLE_FORK": "1"}
 
+# A local Ray's daemons a command's own single node has no use for, not started (Node's
+# methods that start them): the autoscaler monitor (one fixed node: nothing to scale), the
+# log monitor (log_to_driver=False: nothing reads what it forwards) and the dashboard's API
+# server (include_dashboard=False: no UI; Tune uses neither the state nor the jobs API). They
+# are ~1.7 s of CPU at every sweep's start on 2 cores, and ray.init waits for the API server
+# before it starts the raylet. A `ray start` cluster (--address, compose) keeps all of them.
+UNUSED_LOCAL_DAEMONS = ("start_monitor", "start_log_monitor", "start_api_server")
+
 # The local Ray of pgservice's own this process started: its GCS address, and the driver's
 # environment at its ray.init (what that Ray's workers have).
 _LOCAL_RAY: tuple[str, dict[str, str]] | None = None
@@ -105,9 +113,36 @@ def _init_ray(address: str | None) -> None:
         for key, value in TUNE_DEFAULT_ENV.items():
             os.environ.setdefault(key, value)
         inherited = dict(os.environ)  # what Ray's processes, spawned by ray.init, start with
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
-                 _system_config=LOCAL_SYSTEM_CONFIG, **kwargs)
+        with _unused_daemons_skipped():
+            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
+                     _system_config=LOCAL_SYSTEM_CONFIG, **kwargs)
         _LOCAL_RAY = (ray.get_runtime_context().gcs_address, inherited)
+
+
+@contextmanager
+def _unused_daemons_skipped() -> Iterator[bool]:
+    """While a local Ray starts: Ray's Node does not start UNUSED_LOCAL_DAEMONS. Yields
+    whether it applied; a Ray whose Node lacks one of those methods starts them all."""
+    try:
+        from ray._private.node import Node
+    except ImportError:
+        yield False
+        return
+    saved = {name: Node.__dict__.get(name) for name in UNUSED_LOCAL_DAEMONS}
+    if any(not callable(method) for method in saved.values()):
+        yield False
+        return
+
+    def not_started(self, *args, **kwargs) -> None:
+        return None
+
+    for name in saved:
+        setattr(Node, name, not_started)
+    try:
+        yield True
+    finally:
+        for name, method in saved.items():
+            setattr(Node, name, method)
 
 
 def _local_ray_env() -> dict[str, str] | None:

@@ -269,6 +269,7 @@ with trials_in_prestarted_workers() as applied:
 results = [r.metrics for r in grid]
 node = ray._private.worker._global_node
 pids = [info.process.pid for infos in node.all_processes.values() for info in infos]
+kinds = sorted(node.all_processes)
 with open(os.path.join(node.get_logs_dir_path(), "raylet.out")) as log:
     started = [int(line.split(" pid ")[1].split()[0]) for line in log if "Started worker process" in line]
 shutdown_ray()
@@ -280,7 +281,7 @@ for pid in pids:
     except ProcessLookupError:
         pass
 print(json.dumps({"applied": applied, "found": [r["found"] for r in results], "pids": len(pids), "alive": alive,
-                  "initialized": ray.is_initialized(), "workers_started": started, "cpus": os.cpu_count(),
+                  "initialized": ray.is_initialized(), "workers_started": started, "kinds": kinds, "cpus": os.cpu_count(),
                   "trial_pids": sorted({r["pid"] for r in results}), "pl": [r["pl"] for r in results],
                   "aws": [r["aws"] for r in results]}))
 """
@@ -304,4 +305,8 @@ def test_a_local_ray_s_trials_run_in_its_first_workers_which_import_what_a_trial
     assert set(result["trial_pids"]) <= set(result["workers_started"])
     assert len(result["trial_pids"]) == min(2, result["cpus"])
     assert result["pl"] == ["1", "1"] and result["aws"] == ["pgservice-probe"] * 2
-    assert result["pids"] >= 4 and result["alive"] == [] and result["initialized"] is False
+    # Its daemons: the GCS and the raylet, not the autoscaler monitor, the log monitor or the
+    # dashboard's API server (nothing of a command's own single node uses them).
+    assert {"gcs_server", "raylet"} <= set(result["kinds"])
+    assert not {"monitor", "log_monitor", "dashboard"} & set(result["kinds"])
+    assert result["pids"] >= 2 and result["alive"] == [] and result["initialized"] is False
