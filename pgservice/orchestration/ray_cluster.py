@@ -32,9 +32,12 @@ TUNE_DEFAULT_ENV = {"PL_DISABLE_FORK": "1"}
 # A local Ray's daemons a command's own single node has no use for, not started (Node's
 # methods that start them): the autoscaler monitor (one fixed node: nothing to scale), the
 # log monitor (log_to_driver=False: nothing reads what it forwards) and the dashboard's API
-# server (include_dashboard=False: no UI; Tune uses neither the state nor the jobs API). They
-# are ~1.7 s of CPU at every sweep's start on 2 cores, and ray.init waits for the API server
-# before it starts the raylet. A `ray start` cluster (--address, compose) keeps all of them.
+# server (include_dashboard=False: no UI, and with its HTTP frontend disabled it served no
+# API either; Tune uses neither). They are ~1.7 s of CPU at every sweep's start on 2 cores,
+# and ray.init waits for the API server before it starts the raylet. The address the API
+# server would have published (where nothing listens, its frontend disabled) is still put in
+# the GCS: the dashboard agent's event module asks for it every second, with a traceback in
+# its log, until it is there. A `ray start` cluster (--address, compose) keeps all of them.
 UNUSED_LOCAL_DAEMONS = ("start_monitor", "start_log_monitor", "start_api_server")
 
 # The local Ray of pgservice's own this process started: its GCS address, and the driver's
@@ -136,8 +139,19 @@ def _unused_daemons_skipped() -> Iterator[bool]:
     def not_started(self, *args, **kwargs) -> None:
         return None
 
+    def address_only(self, *args, **kwargs) -> None:
+        try:
+            from ray._private import ray_constants
+
+            port = self._ray_params.dashboard_port or ray_constants.DEFAULT_DASHBOARD_PORT  # as Ray's services
+            address = f"{self._ray_params.dashboard_host}:{port}"
+            self.get_gcs_client().internal_kv_put(ray_constants.DASHBOARD_ADDRESS.encode(), address.encode(), True,
+                                                  namespace=ray_constants.KV_NAMESPACE_DASHBOARD)
+        except Exception:  # noqa: BLE001 - only the agent's log is quieter for it
+            pass
+
     for name in saved:
-        setattr(Node, name, not_started)
+        setattr(Node, name, address_only if name == "start_api_server" else not_started)
     try:
         yield True
     finally:
@@ -194,7 +208,9 @@ def shutdown_ray() -> None:
     Ray's exit hook sleeps 0.5 s before its shutdown; called here, it does not. And a local
     Ray's autoscaler monitor, terminated after the GCS it reports to, hangs in its signal
     handler until Ray kills it a second later: it is killed first (a single node of
-    pgservice's own has nothing to autoscale or keep). A joined cluster is only left."""
+    pgservice's own has nothing to autoscale or keep). A local Ray started without it
+    (UNUSED_LOCAL_DAEMONS) has none to kill; this is for one whose Ray started it anyway. A
+    joined cluster is only left."""
     import ray
 
     if not ray.is_initialized():

@@ -270,6 +270,8 @@ results = [r.metrics for r in grid]
 node = ray._private.worker._global_node
 pids = [info.process.pid for infos in node.all_processes.values() for info in infos]
 kinds = sorted(node.all_processes)
+with open(os.path.join(node.get_logs_dir_path(), "dashboard_agent.log")) as log:
+    agent_errors = log.read().count("Get dashboard http address failed")
 with open(os.path.join(node.get_logs_dir_path(), "raylet.out")) as log:
     started = [int(line.split(" pid ")[1].split()[0]) for line in log if "Started worker process" in line]
 shutdown_ray()
@@ -281,7 +283,8 @@ for pid in pids:
     except ProcessLookupError:
         pass
 print(json.dumps({"applied": applied, "found": [r["found"] for r in results], "pids": len(pids), "alive": alive,
-                  "initialized": ray.is_initialized(), "workers_started": started, "kinds": kinds, "cpus": os.cpu_count(),
+                  "initialized": ray.is_initialized(), "workers_started": started, "kinds": kinds,
+                  "agent_errors": agent_errors, "cpus": os.cpu_count(),
                   "trial_pids": sorted({r["pid"] for r in results}), "pl": [r["pl"] for r in results],
                   "aws": [r["aws"] for r in results]}))
 """
@@ -309,4 +312,7 @@ def test_a_local_ray_s_trials_run_in_its_first_workers_which_import_what_a_trial
     # dashboard's API server (nothing of a command's own single node uses them).
     assert {"gcs_server", "raylet"} <= set(result["kinds"])
     assert not {"monitor", "log_monitor", "dashboard"} & set(result["kinds"])
+    # The dashboard agent found the address the API server would have published: without it,
+    # it logs a traceback a second for as long as Ray runs (here, the trials' 3 s and more).
+    assert result["agent_errors"] == 0
     assert result["pids"] >= 2 and result["alive"] == [] and result["initialized"] is False
