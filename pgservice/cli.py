@@ -456,6 +456,11 @@ def run() -> None:
     run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
     if run_exitfuncs is None:  # not CPython: the ordinary exit
         sys.exit(code)
+    # As Python's own exit does, threading's exit callbacks first: concurrent.futures' stops
+    # the idle workers of every thread pool still alive (MLflow's artifact repositories keep
+    # one each), which a join would otherwise wait on for ever; queued work is done first.
+    for callback in reversed(getattr(threading, "_threading_atexits", [])):
+        callback()
     for thread in threading.enumerate():
         if thread is not threading.main_thread() and not thread.daemon:
             thread.join()

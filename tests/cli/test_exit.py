@@ -39,6 +39,29 @@ def test_exit_handlers_and_threads_finish_before_the_process_ends(tmp_path):
     assert (tmp_path / "thread.txt").read_text() == "written"
 
 
+def test_an_idle_thread_pool_does_not_keep_the_command_from_ending(tmp_path):
+    """A thread pool still alive at the end (MLflow's artifact repositories keep one each,
+    its workers idle) is stopped as Python's own exit stops it; its queued work is done first."""
+    code = (
+        "import concurrent.futures, time\n"
+        "from pgservice import cli\n"
+        f"out = {str(tmp_path / 'pool.txt')!r}\n"
+        "pool = concurrent.futures.ThreadPoolExecutor(2)\n"
+        "pool.submit(lambda: None).result()\n"
+        "def late():\n"
+        "    time.sleep(0.5)\n"
+        "    with open(out, 'w') as f:\n"
+        "        f.write('written')\n"
+        "def work():\n"
+        "    pool.submit(late)\n"
+        "cli.main = work\n"
+        "cli.run()\n"
+    )
+    proc = _run(code, tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "pool.txt").read_text() == "written"
+
+
 def test_a_string_exit_and_a_bug_leave_as_python_would(tmp_path):
     proc = _run("import sys\nfrom pgservice import cli\ncli.main = lambda: sys.exit('no way')\ncli.run()\n", tmp_path)
     assert (proc.returncode, proc.stderr.strip()) == (1, "no way")
