@@ -123,17 +123,17 @@ def _init_ray(address: str | None) -> None:
 
 
 @contextmanager
-def _unused_daemons_skipped() -> Iterator[bool]:
-    """While a local Ray starts: Ray's Node does not start UNUSED_LOCAL_DAEMONS. Yields
-    whether it applied; a Ray whose Node lacks one of those methods starts them all."""
+def _unused_daemons_skipped() -> Iterator[None]:
+    """While a local Ray starts: Ray's Node does not start UNUSED_LOCAL_DAEMONS. A Ray whose
+    Node lacks one of those methods starts them all."""
     try:
         from ray._private.node import Node
     except ImportError:
-        yield False
+        yield
         return
     saved = {name: Node.__dict__.get(name) for name in UNUSED_LOCAL_DAEMONS}
     if any(not callable(method) for method in saved.values()):
-        yield False
+        yield
         return
 
     def not_started(self, *args, **kwargs) -> None:
@@ -153,7 +153,7 @@ def _unused_daemons_skipped() -> Iterator[bool]:
     for name in saved:
         setattr(Node, name, address_only if name == "start_api_server" else not_started)
     try:
-        yield True
+        yield
     finally:
         for name, method in saved.items():
             setattr(Node, name, method)
