@@ -12,6 +12,7 @@ def quiet(verbose: bool) -> None:
         os.environ["PGSERVICE_VERBOSE"] = "1"
         return
     os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
+    os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
 
 
 def resume_command(spec) -> str:

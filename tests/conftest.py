@@ -47,3 +47,16 @@ def pytest_runtest_makereport(item, call):
 @pytest.fixture
 def workdir(tmp_path: Path) -> Path:
     return tmp_path
+
+
+def curve_of(client, run_id: str):
+    """A repetition run's per-episode series (tracking/curves.py) as a DataFrame, read as
+    `pgservice report` reads it: only the files its manifest names, each checked."""
+    from pgservice.tracking.curves import read_curve
+
+    return read_curve(client, run_id, client.get_run(run_id).data.tags)
+
+
+def episodes_of(client, run_id: str) -> list[int]:
+    """The episode indices a repetition's series holds, in order (each must appear once)."""
+    return curve_of(client, run_id)["episode"].tolist()

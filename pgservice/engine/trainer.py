@@ -126,6 +126,7 @@ class Trainer:
         rows = list(self.active)
         env = self.pool.get(len(rows) * n_eps)
         explore = self.exploration()
+        played = self.sigma_now()
         actor = self.dist.step_actor(self.actor.numpy_policy(), self.rng, (len(rows), n_eps), "explore", explore,
                                      record_noise=self.config.log_prob == "noisy")
         roll = play(env, actor, len(rows), n_eps, self.rng, distribution=self.dist)
@@ -149,6 +150,8 @@ class Trainer:
             actor_loss=a_loss.tolist(),
             critic_loss=None if c_loss is None else c_loss.tolist(),
             steps=roll.steps,
+            lengths=[roll.lengths[j].tolist() for j in range(len(rows))],
+            played_sigma=played,
         )
         decisions = [
             self.lifecycles[i].after_update(event.returns[j], bool(finite[j])) for j, i in enumerate(rows)

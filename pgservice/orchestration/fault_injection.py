@@ -1,9 +1,15 @@
-"""Fault injection for the reliability tests: PGSERVICE_FAULT=raise:N, kill:N or nan:N.
+"""Fault injection for the reliability tests: PGSERVICE_FAULT=raise:N, kill:N, nan:N,
+kill-uploaded:N or kill-upload:N.
 
 The driver reads the variable when the sweep starts (an unknown fault or a bad N is bad
 input) and keeps it in the sweep spec; a trial's first attempt then raises, SIGKILLs its own
 worker process, or writes NaN into the first active repetition's actor weights, after N
-updates. Restored attempts run clean. (Ray ships a failure injector for its own tests, but it
+updates. Two faults hit the curve files (tracking/curves.py): `kill-uploaded` SIGKILLs the
+worker at its first commit after N updates that wrote a chunk, once the chunk is uploaded
+and named in the manifest but before the checkpoint is taken; `kill-upload` makes the
+trial's tracking writer, at its first chunk after N updates, upload only the first half of
+the file and then SIGKILL the worker and itself (a chunk cut off mid-upload, never named in
+the manifest). Restored attempts run clean. (Ray ships a failure injector for its own tests, but it
 cannot put a NaN into a repetition at update N.)
 """
 
@@ -16,7 +22,7 @@ from dataclasses import dataclass
 from pgservice.engine.config import ConfigError
 
 ENV_VAR = "PGSERVICE_FAULT"
-ACTIONS = ("raise", "kill", "nan")
+ACTIONS = ("raise", "kill", "nan", "kill-uploaded", "kill-upload")
 
 
 @dataclass
@@ -53,10 +59,19 @@ class FaultInjector:
     def __init__(self, spec: str | None, first_attempt: bool) -> None:
         self.fault = Fault.parse(spec) if spec and first_attempt else None
 
-    def after_step(self, trainer) -> None:
+    def after_step(self, trainer, writer=None) -> None:
         fault = self.fault
         if fault is None or trainer.updates < fault.after_updates:
             return
+        if fault.action == "kill-upload":
+            if writer is not None:
+                from pgservice.tracking.ops import CutNextUpload
+
+                writer.send(CutNextUpload())
+            self.fault = None
+            return
+        if fault.action == "kill-uploaded":
+            return  # after_commit
         if fault.action == "nan":
             import torch
 
@@ -67,3 +82,9 @@ class FaultInjector:
         if fault.action == "kill":
             os.kill(os.getpid(), signal.SIGKILL)
         raise RuntimeError(f"injected fault after {trainer.updates} updates")
+
+    def after_commit(self, trainer, chunks: int) -> None:
+        """After a commit that wrote `chunks` curve chunks, before its checkpoint."""
+        fault = self.fault
+        if fault and fault.action == "kill-uploaded" and trainer.updates >= fault.after_updates and chunks:
+            os.kill(os.getpid(), signal.SIGKILL)

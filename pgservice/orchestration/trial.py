@@ -194,7 +194,9 @@ class TrialAttempt:
             trainer.load_state_dict(state["trainer"])
             tracker = self.tracker = MlflowReporter.adopt(self.writer, self.config, self.runs, set(trainer.results),
                                                           log_models=sweep.log_models, deferred=True)
-            tracker.resume(update=trainer.updates)
+            tracker.load_state_dict(state.get("reporter"))
+            tracker.resume(update=trainer.updates,
+                           episodes={i: life.episodes for i, life in enumerate(trainer.lifecycles)})
             trainer.reporter = FanOutReporter([tracker, self.episodes])
             tracker.set_tags(SET, {Tag.RESTORED: str(self.restores)})
             tracker.warm_up(trainer.architectures())
@@ -209,14 +211,14 @@ class TrialAttempt:
         pause_mark = (episodes_trained(self.trainer) // grace + 1) * grace if grace else None
         last = time.monotonic()
         while self.trainer.step():
-            faults.after_step(self.trainer)
+            faults.after_step(self.trainer, self.writer)
             trained = episodes_trained(self.trainer)
             at_mark = trained >= mark
             due = time.monotonic() - last >= self.sweep.checkpoint_seconds
             if pause_mark is not None and trained >= pause_mark:
                 due, pause_mark = True, (trained // grace + 1) * grace
             if at_mark or due:
-                self.report(final=False, at_mark=at_mark, checkpoint=due)
+                self.report(final=False, at_mark=at_mark, checkpoint=due, faults=faults)
             if at_mark:
                 mark = (trained // every + 1) * every
             if due:
@@ -244,7 +246,7 @@ class TrialAttempt:
             self.logged_outage = outage
             self.tracker.log_metrics(SET, [(Metric.TRACKING_OUTAGE_SECONDS, outage, stamp, self.trainer.updates)])
 
-    def report(self, final: bool, at_mark: bool = True, checkpoint: bool = True) -> None:
+    def report(self, final: bool, at_mark: bool = True, checkpoint: bool = True, faults=None) -> None:
         """Report the intermediate (or final) result to Tune; with a checkpoint, first commit
         MLflow's writes, then report with a checkpoint of the same moment."""
         from ray import tune
@@ -296,6 +298,8 @@ class TrialAttempt:
         self._log_outage(stamp)
         with self._timed("commit_seconds"):
             self.runs.update(tracker.commit())  # MLflow now holds what this checkpoint holds
+        if faults is not None:
+            faults.after_commit(trainer, tracker.committed_chunks)
         self.runs_asked = None
         runs = self.runs
         metrics["mlflow_run_id"], metrics["repetitions_json"] = runs[SET], self._standing(runs)
@@ -305,7 +309,7 @@ class TrialAttempt:
             tracker.commit()
         metrics["tracking_outage_seconds"] = self.outage()
         state = {"trainer": trainer.state_dict(), "runs": runs, "episodes": self.episodes.episodes,
-                 "restores": self.restores, "outage_seconds": self.outage()}
+                 "restores": self.restores, "outage_seconds": self.outage(), "reporter": tracker.state_dict()}
         metrics.update(self.waits)
         with self._timed("checkpoint_seconds"), checkpoint_directory(state) as d:
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
@@ -328,6 +332,7 @@ class TrialAttempt:
                 if self.trainer.updates != self.objective_update:
                     score = objective_of([r.as_dict() for r in self.trainer.ordered_results()], progress(self.trainer))[0]
                     self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, now_ms(), self.trainer.updates)])
+                self.tracker.close_curves()
                 self.tracker.commit(timeout=STOP_SECONDS / 2)
         except Exception:  # noqa: BLE001 - ending the runs matters more
             pass

@@ -40,19 +40,20 @@ class RunStore:
         self.experiments: dict[str, str] = {}
         self.retrying = False  # the op being applied was tried before (CreateRun looks for its token)
         self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
-        self._bulk: Any = None  # tracking/bulk_metrics.py's writer, or False for MLflow's log_batch
+        self._curves: Any = None
+
+    @property
+    def curves(self):
+        """The runs' per-episode series (tracking/curves.py), through this store's client."""
+        if self._curves is None:
+            from pgservice.tracking.curves import CurveStore
+
+            self._curves = CurveStore(self.client)
+        return self._curves
 
     def log_metrics(self, parts: list[tuple[str, list[MetricPoint]]]) -> None:
-        """Metric points into runs ((run id, points), in order): in one transaction for a
-        sqlite or PostgreSQL store (tracking/bulk_metrics.py, the same rows MLflow writes),
-        else by MLflow's log_batch."""
-        if self._bulk is None:
-            from pgservice.tracking.bulk_metrics import BulkMetrics
-
-            self._bulk = BulkMetrics.for_client(self.client) or False
-        if self._bulk:
-            self._bulk.log_many(parts)
-            return
+        """Metric points into runs ((run id, points), in order), by MLflow's log_batch: one
+        request a run and 1000 points."""
         from mlflow.entities import Metric
 
         for run_id, points in parts:
@@ -137,6 +138,7 @@ class AdoptRun(NameRun):
         client = store.client
         run = client.get_run(self.run_id)
         store.adopted_tags[self.key] = {k: v for k, v in run.data.tags.items() if k.startswith(Tag.ADOPTED_PREFIXES)}
+        store.curves.adopt(self.run_id, run.data.tags.get(Tag.CURVE))
         # The latest step of every metric: a restored trial does not send those steps again.
         store.latest_steps[self.key] = {
             name: max(int(m.step) for m in client.get_metric_history(self.run_id, name)) for name in run.data.metrics
@@ -213,6 +215,48 @@ def merge_metrics(ops: list[Op]) -> list[Op]:
         else:
             out.append(LogMetricsMany(list(op.parts)) if isinstance(op, LogMetricsMany) else op)
     return out
+
+
+@dataclass
+class LogCurve(Op):
+    """A repetition's episodes [start, start + n) into its series (tracking/curves.py): a
+    chunk, or with final the whole series as one file; the manifest tag after the upload."""
+
+    label: ClassVar[str] = "curve"
+    key: str
+    start: int
+    columns: dict[str, Any] = field(repr=False)  # returns, lengths, updates, sigmas: equal-length lists
+    final: bool = False
+
+    def apply(self, store: RunStore) -> None:
+        from pgservice.tracking.curves import episodes_table
+
+        c = self.columns
+        table = episodes_table(self.start, c["returns"], c["lengths"], c["updates"], c["sigmas"])
+        store.curves.append(store.runs[self.key], self.start, table, self.final)
+
+
+@dataclass
+class TruncateCurve(Op):
+    """An adopted repetition's series cut back to the episodes its trial's checkpoint holds."""
+
+    label: ClassVar[str] = "curve"
+    key: str
+    episodes: int
+
+    def apply(self, store: RunStore) -> None:
+        store.curves.truncate(store.runs[self.key], self.episodes)
+
+
+@dataclass
+class CutNextUpload(Op):
+    """The reliability tests' `kill-upload` fault (orchestration/fault_injection.py): the
+    writer's next curve chunk is uploaded half, then the trial's process and the writer die."""
+
+    label: ClassVar[str] = "fault"
+
+    def apply(self, store: RunStore) -> None:
+        store.curves.cut_next_upload = True
 
 
 @dataclass

@@ -1,10 +1,13 @@
 """The engine's Reporter written to MLflow: one run per set, one nested run per repetition.
 
-Per repetition run: params (the config, the seed), the training return of every episode
-(step = episode index) plus sigma, last-100 mean and losses every 5th update (step =
-episodes trained), every validation's returns as JSON and a histogram PNG of the returns of
-episodes that did not reach the time limit (CartPole: the non-500 returns), the actor (and
-critic) as MLflow pytorch models, and tags with status and reason (names: tracking/schema.py).
+Per repetition run: params (the config, the seed); every training episode (return, length,
+update, sigma) in its Parquet series (tracking/curves.py: chunks while it trains, one file
+once it ended); every 5th update (or fewer: schema.metrics_every, at most ~480 points a
+series) `train_return_mean` (the mean return of the episodes since the previous point),
+sigma, last-100 mean and losses (step = episodes trained); every validation's returns as
+JSON and a histogram PNG of the returns of episodes that did not reach the time limit
+(CartPole: the non-500 returns), the actor (and critic) as MLflow pytorch models, and tags
+with status and reason (names: tracking/schema.py).
 
 The reporter only builds ops (tracking/ops.py); a TrackingWriter process applies them. In
 deferred mode (Tune trials) events are held until send() (at every reported episode mark:
@@ -12,12 +15,16 @@ the writer writes them while the trainer goes on) or commit() (send and wait, ri
 checkpoint). MLflow may then hold more than the last checkpoint: each send ends with the
 `committed_update` tag, and a trial restored from the checkpoint replays the same events
 into the same runs, skipping those up to that update, metric steps MLflow holds, and models
-it holds: no duplicates, nothing lost.
+it holds: no duplicates, nothing lost. The series is the exception: it is written only at
+commits (and when a repetition ends), and a restored trial cuts it back to its checkpoint
+and writes the replayed episodes again. What the thinned means accumulate between points is
+part of the trial's checkpoint (state_dict).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
 from typing import Any
 
@@ -27,11 +34,14 @@ from pgservice.engine.config import REPORT_ENV, TrainConfig
 from pgservice.engine.events import FinishEvent, UpdateEvent, ValidationEvent
 from pgservice.engine.results import validated_summary
 from pgservice.tracking.artifacts import has_softmax, mlp_tensors
+from pgservice.tracking.curves import CHUNK_SECONDS
+from pgservice.tracking.curves import FORMAT as CURVE_FORMAT
 from pgservice.tracking.ops import (
     METRIC_BATCH,
     AdoptRun,
     CreateRun,
     EndRun,
+    LogCurve,
     LogDict,
     LogHistogram,
     LogMetrics,
@@ -41,13 +51,25 @@ from pgservice.tracking.ops import (
     Op,
     PurgeRuns,
     SetTags,
+    TruncateCurve,
     WarmUp,
     merge_metrics,
 )
-from pgservice.tracking.schema import UPDATE_METRICS_EVERY, Artifact, Kind, Metric, Tag
+from pgservice.tracking.schema import Artifact, Kind, Metric, Tag, metrics_every
 from pgservice.tracking.writer import TrackingWriter
 
 SET = "set"  # the writer's key of the set's (or trial's) run; repetitions are rep<i>
+# A Tune trial's held-back writes go to its writer at most this often between commits (the
+# tracking server pays per request: a trial's marks come several times a second).
+SEND_SECONDS = 5.0
+# Set to 1: also log every training episode's return as the metric `train_return` (step =
+# episode index), as pgservice did before the Parquet series: ~150 us of tracking-server CPU
+# a point. For comparing with runs of that time; off by default.
+EPISODE_METRICS_ENV = "PGSERVICE_EPISODE_METRICS"
+
+
+def _episode_metrics() -> bool:
+    return os.environ.get(EPISODE_METRICS_ENV, "").strip().lower() in ("1", "true", "yes", "on")
 
 
 def config_params(config: TrainConfig) -> dict[str, str]:
@@ -83,6 +105,16 @@ class MlflowReporter:
         # leaves a prefix of its metrics in MLflow; the replay sends the rest.
         self.logged_steps: dict[str, dict[str, int]] = {}
         self.logged_tags: dict[str, dict[str, str]] = {}
+        self.every = metrics_every(config.budget, config.update_every)
+        self.episode_metrics = _episode_metrics()
+        # Per repetition: the episodes not yet in its series (from curve_start on), and the sum
+        # and count of the returns since its last train_return_mean point.
+        self.curve: dict[str, dict[str, list]] = {k: _no_rows() for k in self.keys}
+        self.curve_start: dict[str, int] = {k: 0 for k in self.keys}
+        self.since: dict[str, list[float]] = {k: [0.0, 0] for k in self.keys}
+        self.last_chunk = time.monotonic()
+        self.last_send = float("-inf")
+        self.committed_chunks = 0  # curve chunks the last commit wrote
 
     # -- opening the run tree ---------------------------------------------------------------
     @classmethod
@@ -107,7 +139,7 @@ class MlflowReporter:
                               {Tag.KIND: run_kind, Tag.DESCRIPTION: described, **(tags or {})}, params))
         for i, seed in enumerate(seeds):
             writer.send(CreateRun(f"rep{i}", experiment, SET, f"{name}, rep {i} (seed {seed})",
-                                  {Tag.KIND: Kind.REPETITION, Tag.REPETITION: str(i),
+                                  {Tag.KIND: Kind.REPETITION, Tag.REPETITION: str(i), Tag.CURVE_FORMAT: CURVE_FORMAT,
                                    Tag.DESCRIPTION: f"repetition {i} (seed {seed}) of {config.label()}",
                                    **(rep_tags or {})},
                                   params | {"repetition_seed": str(seed), "repetition": str(i)}))
@@ -137,30 +169,73 @@ class MlflowReporter:
             self.writer.send(WarmUp(models=self.log_models, architectures=architectures))
             self.writer.warmed_up = True
 
-    def resume(self, update: int) -> None:
+    def resume(self, update: int, episodes: dict[int, int] | None = None) -> None:
         """After adopt(): read back what the runs hold, so that replayed events up to the
-        last committed update, and metric steps MLflow holds, are not sent again."""
+        last committed update, and metric steps MLflow holds, are not sent again; the open
+        repetitions' series cut back to `episodes` (repetition index -> episodes trained at
+        the checkpoint), from where the replay writes them again."""
+        for i, n in (episodes or {}).items():
+            key = self.keys[i]
+            if key in self.open:
+                self.writer.send(TruncateCurve(key, int(n)))
+                self.curve_start[key] = int(n)
         self.writer.barrier()
         self.skip_until_update = int(self.writer.adopted_tags.get(SET, {}).get(Tag.COMMITTED_UPDATE, "0"))
         self.logged_steps = dict(self.writer.latest_steps)
         self.logged_tags = dict(self.writer.adopted_tags)
         self.current_update = update
 
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint must hold for the thinned means to continue as uninterrupted."""
+        return {"since": {k: list(v) for k, v in self.since.items()}}
+
+    def load_state_dict(self, state: dict[str, Any] | None) -> None:
+        for key, (total, count) in (state or {}).get("since", {}).items():
+            if key in self.since:
+                self.since[key] = [float(total), int(count)]
+
     # -- Reporter ---------------------------------------------------------------------------
     def on_update(self, event: UpdateEvent) -> None:
         self.current_update = event.update
-        if event.update <= self.skip_until_update:
-            return
         started = time.perf_counter()
+        # The series and the means' sums follow every event, replayed ones too (the series was
+        # cut back to the checkpoint; the sums are the checkpoint's).
+        due = event.update % self.every == 0
+        points: list[tuple[str, float, int]] = []
+        for j, i in enumerate(event.rows):
+            key = self.keys[i]
+            rets = event.returns[j]
+            rows = self.curve[key]
+            rows["returns"] += rets
+            rows["lengths"] += event.lengths[j] if event.lengths else [0] * len(rets)
+            rows["updates"] += [event.update] * len(rets)
+            rows["sigmas"] += [event.played_sigma[j] if event.played_sigma else float("nan")] * len(rets)
+            since = self.since[key]
+            since[0] += float(sum(rets))
+            since[1] += len(rets)
+            if due and since[1]:
+                points.append((key, since[0] / since[1], event.first_episode[j] + len(rets)))
+                self.since[key] = [0.0, 0]
+        if not self.deferred and time.monotonic() - self.last_chunk >= CHUNK_SECONDS:
+            self._write_curves()
+        if event.update <= self.skip_until_update:
+            self.seconds += time.perf_counter() - started
+            return
         ts = now_ms()
+        means = {key: (value, step) for key, value, step in points}
         for j, i in enumerate(event.rows):
             key = self.keys[i]
             out = self.pending[key]
-            first = event.first_episode[j]
-            out.extend((Metric.TRAIN_RETURN, float(r), ts, first + k) for k, r in enumerate(event.returns[j]))
-            if event.update % UPDATE_METRICS_EVERY:
+            if self.episode_metrics:
+                first = event.first_episode[j]
+                out.extend((Metric.TRAIN_RETURN, float(r), ts, first + k) for k, r in enumerate(event.returns[j]))
+            if not due:
+                if len(out) >= METRIC_BATCH:
+                    self._flush(key)
                 continue
-            step = first + len(event.returns[j])
+            step = event.first_episode[j] + len(event.returns[j])
+            if key in means:
+                out.append((Metric.TRAIN_RETURN_MEAN, means[key][0], ts, means[key][1]))
             out.append((Metric.SIGMA, event.sigma[j], ts, step))
             for name, value in (
                 (Metric.TRAIN_RETURN_LAST100, event.recent_mean[j]),
@@ -200,6 +275,9 @@ class MlflowReporter:
 
     def on_finish(self, event: FinishEvent) -> None:
         key = self.keys[event.result.index]
+        # The whole series as one file (it was cut back to the checkpoint, so also when MLflow
+        # holds the rest of this finish already).
+        self._write_curve(key, final=True)
         if self.current_update <= self.skip_until_update:
             # MLflow holds this finish already; adopt() had marked the run RUNNING again.
             self._emit(EndRun(key, "FINISHED"))
@@ -208,7 +286,12 @@ class MlflowReporter:
         started = time.perf_counter()
         result = event.result
         ts = now_ms()
-        metrics = [
+        metrics = []
+        total, count = self.since[key]
+        if count:  # the episodes since the last point
+            metrics.append((Metric.TRAIN_RETURN_MEAN, total / count, ts, result.train_episodes))
+            self.since[key] = [0.0, 0]
+        metrics += [
             (Metric.TRAIN_EPISODES, float(result.train_episodes), ts, 0),
             (Metric.VALIDATION_ATTEMPTS, float(len(result.validations)), ts, 0),
             (Metric.SOLVED, 1.0 if result.status == "solved" else 0.0, ts, 0),
@@ -225,7 +308,7 @@ class MlflowReporter:
         if self.log_models:
             held = self.logged_tags.get(key, {})
             # The logged models' own metrics: how the repetition ended.
-            own = {m[0]: m[1] for m in metrics if m[0] != Metric.WALL_SECONDS}
+            own = {m[0]: m[1] for m in metrics if m[0] not in (Metric.WALL_SECONDS, Metric.TRAIN_RETURN_MEAN)}
             if Tag.model_uri("actor") not in held:
                 # probabilities for Discrete actions, the raw (unclipped) mean for Box actions
                 self._emit(LogModel(key, "actor", mlp_tensors(event.actor), has_softmax(event.actor), own))
@@ -244,14 +327,25 @@ class MlflowReporter:
 
     # -- committing and ending ---------------------------------------------------------------
     def commit(self, timeout: float | None = None) -> dict[str, str]:
-        """Send everything held back and wait (at most timeout s, else the writer's own
-        limit) until it is written; the key -> run id map."""
-        self.send()
+        """Write the open repetitions' new episodes into their series, send everything held
+        back and wait (at most timeout s, else the writer's own limit) until it is written;
+        the key -> run id map."""
+        self.committed_chunks = self._write_curves()
+        self.send(force=True)
         return self.writer.barrier(timeout)
 
-    def send(self) -> None:
+    def close_curves(self) -> None:
+        """The open repetitions' series each as one file (a trial Tune stops)."""
+        for key in sorted(self.open):
+            self._write_curve(key, final=True)
+
+    def send(self, force: bool = False) -> None:
         """Send everything held back, without waiting: the writer writes it while the trainer
-        goes on (MLflow may then hold more than the last checkpoint: a restored trial skips it)."""
+        goes on (MLflow may then hold more than the last checkpoint: a restored trial skips it).
+        Unless forced, at most every SEND_SECONDS (what waits goes with a later send or commit)."""
+        if not force and time.monotonic() - self.last_send < SEND_SECONDS:
+            return
+        self.last_send = time.monotonic()
         for key in self.keys:
             self._flush(key)
         if self.deferred:
@@ -274,6 +368,7 @@ class MlflowReporter:
         """End still-open repetition runs with status and the set's run with summary metrics."""
         for key in sorted(self.open):
             self._flush(key)
+            self._write_curve(key, final=True)
             self._emit(EndRun(key, status))
         self.open.clear()
         ts = now_ms()
@@ -310,6 +405,22 @@ class MlflowReporter:
         writer.send(EndRun(SET, status))
         writer.barrier(timeout=60)
 
+    def _write_curves(self) -> int:
+        """The open repetitions' new episodes, a chunk each; how many chunks."""
+        written = sum(self._write_curve(key, final=False) for key in self.keys if key in self.open)
+        self.last_chunk = time.monotonic()
+        return written
+
+    def _write_curve(self, key: str, final: bool) -> bool:
+        """The episodes not yet in key's series as a chunk (final: the whole series as one file)."""
+        rows = self.curve[key]
+        if not rows["returns"] and not final:
+            return False
+        self._emit(LogCurve(key, self.curve_start[key], rows, final))
+        self.curve_start[key] += len(rows["returns"])
+        self.curve[key] = _no_rows()
+        return True
+
     def _not_logged(self, key: str, metrics: list[MetricPoint]) -> list[MetricPoint]:
         """The metrics past the latest step MLflow holds for their name (steps only grow)."""
         latest = self.logged_steps[key]
@@ -326,3 +437,7 @@ class MlflowReporter:
             self.queued.append(op)
         else:
             self.writer.send(op)
+
+
+def _no_rows() -> dict[str, list]:
+    return {"returns": [], "lengths": [], "updates": [], "sigmas": []}

@@ -52,6 +52,9 @@ class Tag:
     ORPHANED = "pgservice.orphaned"  # a killed driver's trial the resumed sweep does not include
     DUPLICATE_OF = "pgservice.duplicate_of"  # a second run a lost creation request left behind
     PRUNED = "pgservice.pruned"  # the sweep's scheduler stopped this trial: the episode it stopped at
+    # A repetition's per-episode series (tracking/curves.py)
+    CURVE_FORMAT = "pgservice.curve_format"  # set at creation: the series is in Parquet files, not train_return
+    CURVE = "pgservice.curve"  # the manifest: the files that hold the series, in order
     MODEL_URI_PREFIX = "model_uri."
     ADOPTED_PREFIXES = ("pgservice.", MODEL_URI_PREFIX)  # the tags a restored trial reads back
 
@@ -80,8 +83,8 @@ class Alias:
 
 
 class Metric:
-    # per repetition, over training (step = episode index, or episodes trained)
-    TRAIN_RETURN = "train_return"
+    # per repetition, over training (step = episodes trained), every metrics_every() updates
+    TRAIN_RETURN_MEAN = "train_return_mean"  # the mean return of the episodes since the previous point
     SIGMA = "sigma"
     TRAIN_RETURN_LAST100 = "train_return_last100"
     ACTOR_LOSS = "actor_loss"
@@ -117,6 +120,9 @@ class Metric:
     CONFIRM_MEAN_VALIDATION_RETURN = "confirm_mean_validation_return"
     CONFIRM_OBJECTIVE = "confirm_objective"
     SEARCH_BEST_OBJECTIVE = "search_best_objective"
+    # Before the curve format (Tag.CURVE_FORMAT): every episode's return, step = episode index.
+    # Read from runs without the format; written only with PGSERVICE_EPISODE_METRICS=1.
+    TRAIN_RETURN = "train_return"
 
 
 class Artifact:
@@ -125,6 +131,12 @@ class Artifact:
     SWEEP_RESULTS_CSV = "sweep_results.csv"
     SWEEP_RESULTS_JSON = "sweep_results.json"
     REPORT_DIR = "report"
+    CURVE_MERGED = "curve/episodes.parquet"  # a repetition's whole series, once it ended
+
+    @staticmethod
+    def curve_chunk(start: int, end: int) -> str:
+        """The episodes [start, end) of a repetition's series, written while it trains."""
+        return f"curve/chunks/episodes_{start:09d}-{end:09d}.parquet"
 
     @staticmethod
     def validation(attempt: int) -> str:
@@ -136,5 +148,15 @@ class Artifact:
         return f"validation/attempt_{attempt}_hist.png"
 
 
-# The per-update metrics are logged every this many updates (train_return: every episode).
+# The per-update metrics are logged every this many updates, or more seldom where a budget
+# would give a series more than MAX_SERIES_POINTS points (metrics_every).
 UPDATE_METRICS_EVERY = 5
+MAX_SERIES_POINTS = 480
+
+
+def metrics_every(budget: int, update_every: int) -> int:
+    """Every how many updates a repetition's per-update series get a point: UPDATE_METRICS_EVERY,
+    or more where the budget's updates (at most ceil(budget / f)) would give more than
+    MAX_SERIES_POINTS points (the MLflow UI charts at most 320 of a series anyway)."""
+    updates = -(-int(budget) // max(1, int(update_every)))
+    return max(UPDATE_METRICS_EVERY, -(-updates // MAX_SERIES_POINTS))

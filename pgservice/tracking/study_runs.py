@@ -1,8 +1,9 @@
 """A sweep or ablation read back from MLflow for `pgservice report`, and the report logged to it.
 
-Everything is read through MLflow (`mlflow.search_runs` into pandas, metric histories,
-artifacts downloaded through the client), so a report builds the same against the embedded
-store or a remote tracking server.
+Everything is read through MLflow (`mlflow.search_runs` into pandas, artifacts downloaded
+through the client: the repetitions' Parquet series, tracking/curves.py, or for runs of
+pgservice before it their `train_return` metric history), so a report builds the same
+against the embedded store or a remote tracking server.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 import pandas as pd
 
 from pgservice.engine.config import VARIANTS, ConfigError
+from pgservice.tracking.curves import read_curve
 from pgservice.tracking.schema import Artifact, Kind, Metric, Tag
 
 
@@ -121,8 +123,8 @@ def _number(x) -> bool:
 def _read_repetition(client, group: Group, rep: pd.Series, tmp: str) -> None:
     """A repetition's training curve and its final validation's returns, into the group."""
     rid = rep["run_id"]
-    hist = client.get_metric_history(rid, Metric.TRAIN_RETURN)
-    group.curves.append(np.array([m.value for m in sorted(hist, key=lambda m: m.step)]))
+    tags = {Tag.CURVE_FORMAT: rep.get(tag_column(Tag.CURVE_FORMAT)), Tag.CURVE: rep.get(tag_column(Tag.CURVE))}
+    group.curves.append(read_curve(client, rid, tags, tmp)["return"].to_numpy())
     attempts = rep.get(metric_column(Metric.VALIDATION_ATTEMPTS))
     if attempts and attempts == attempts and attempts >= 1:
         path = client.download_artifacts(rid, Artifact.validation(int(attempts)), tmp)

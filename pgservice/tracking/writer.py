@@ -183,9 +183,42 @@ class TrackingWriter:
 # A directory: each writer process writes its cProfile stats there when it ends
 # (benchmarks/profile_e2e.py writer); unset, nothing is profiled.
 PROFILE_ENV = "PGSERVICE_WRITER_PROFILE"
+# A directory: each writer process records every message it takes from its queue there, as
+# pickled (seconds since the writer started, message) pairs in `writer-<pid>.pickle`, so a
+# load test can replay a real trial's write stream without training (benchmarks/tracking_load.py).
+RECORD_ENV = "PGSERVICE_WRITER_RECORD"
 
 
-def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
+class _Recorder:
+    """Appends (seconds since start, message) pickles to a file; flushed per message."""
+
+    def __init__(self, directory: str) -> None:
+        import pickle
+
+        os.makedirs(directory, exist_ok=True)
+        self._dump = pickle.dump
+        self._file = open(os.path.join(directory, f"writer-{os.getpid()}.pickle"), "ab")
+        self._start = time.monotonic()
+
+    def __call__(self, message: object) -> None:
+        self._dump((time.monotonic() - self._start, message), self._file)
+        self._file.flush()
+
+
+def read_recording(path: str) -> list[tuple[float, object]]:
+    """A recorded write stream: the (seconds since the writer started, message) pairs in order."""
+    import pickle
+
+    out = []
+    with open(path, "rb") as f:
+        while True:
+            try:
+                out.append(pickle.load(f))
+            except EOFError:
+                return out
+
+
+def _merge_waiting(first: Op, inbox, record=None) -> tuple[list[Op], object]:
     """first and the metric and tag writes already waiting behind it, as one metrics write
     (one transaction instead of one per run and mark, up to MERGE_POINTS points) followed by
     the tags, one write a run in the order of each run's last tag write (a later value of a
@@ -199,6 +232,8 @@ def _merge_waiting(first: Op, inbox) -> tuple[list[Op], object]:
             message = inbox.get_nowait()
         except queue.Empty:
             break
+        if record is not None:
+            record(message)
         if isinstance(message, SetTags):
             # In the order of each run's last tag write: the committed update, written with
             # the last of them, stays after every tag that came before it.
@@ -249,6 +284,7 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
     applier = RetryingApplier(RunStore(tracking_uri), retry_seconds, parent_pid)
     store = applier.store
+    record = _Recorder(os.environ[RECORD_ENV]) if os.environ.get(RECORD_ENV) else None
     held = None  # a message read ahead while merging metrics, applied next
     while True:
         if tick is not None:
@@ -262,8 +298,10 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
                 if os.getppid() != parent_pid:
                     return  # the trainer is gone: nothing more will come
                 continue
+            if record is not None:
+                record(message)
         if isinstance(message, METRIC_OPS):
-            merged, held = _merge_waiting(message, inbox)
+            merged, held = _merge_waiting(message, inbox, record)
             for op in merged:
                 applier.apply(op)
             continue

@@ -9,7 +9,7 @@ import pytest
 import torch
 import yaml
 
-from tests.conftest import run_cli
+from tests.conftest import curve_of, run_cli
 
 # Scaled-down protocol so validation and retraining happen within a few hundred episodes.
 FAST_YAML = {
@@ -72,9 +72,14 @@ def test_mlflow_run_tree(trained):
         assert run.data.tags["status"] == rep["status"]
         assert run.data.tags["reason"] == (rep["reason"] or "")
         assert run.data.params["repetition_seed"] == str(rep["seed"])
-        history = client.get_metric_history(run.info.run_id, "train_return")
-        assert sorted(m.step for m in history) == list(range(rep["train_episodes"]))
-        assert all(m.value >= 8 for m in history)  # CartPole episodes last at least 8 steps
+        curve = curve_of(client, run.info.run_id)
+        assert curve["episode"].tolist() == list(range(rep["train_episodes"]))
+        assert (curve["return"] >= 8).all()  # CartPole episodes last at least 8 steps
+        assert (curve["length"] == curve["return"]).all()  # CartPole: a reward of 1 a step
+        assert curve["update"].tolist() == [e // 10 + 1 for e in range(rep["train_episodes"])]  # f = 10
+        means = client.get_metric_history(run.info.run_id, "train_return_mean")
+        assert "train_return" not in run.data.metrics and means
+        assert max(m.step for m in means) == rep["train_episodes"]
         vals = client.get_metric_history(run.info.run_id, "validation_mean")
         assert [round(m.value, 4) for m in sorted(vals, key=lambda m: m.step)] == [round(v, 4) for v in rep["validations"]]
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "validation")}

@@ -12,7 +12,7 @@ import pytest
 import torch
 import yaml
 
-from tests.conftest import run_cli
+from tests.conftest import episodes_of, run_cli
 from tests.integration.test_tune import FAST_SPACE
 from tests.servers import MlflowServer, PostgresDatabase, RayCluster
 
@@ -62,8 +62,7 @@ def test_sweep_on_two_ray_nodes_tracked_on_the_postgres_backed_server(stack, tmp
     used = {t.data.tags["pgservice.node_id"] for t in trials}
     assert used == {n["id"] for n in nodes if n["alive"]}
     for rep in reps:
-        hist = client.get_metric_history(rep.info.run_id, "train_return")
-        assert len(hist) == int(rep.data.metrics["train_episodes"])
+        assert episodes_of(client, rep.info.run_id) == list(range(int(rep.data.metrics["train_episodes"])))
         attempts = int(rep.data.metrics["validation_attempts"])
         if attempts:
             names = {a.path for a in client.list_artifacts(rep.info.run_id, "validation")}
@@ -148,7 +147,7 @@ def test_ray_job_submit_to_the_head_runs_pgservice_and_needs_the_token(stack, tm
     runs = client.search_runs([exp.experiment_id])
     assert len(runs) == 2 and all(r.info.status == "FINISHED" for r in runs)
     rep = next(r for r in runs if r.info.run_id == summary["repetitions"][0]["mlflow_run_id"])
-    assert len(client.get_metric_history(rep.info.run_id, "train_return")) == summary["repetitions"][0]["train_episodes"]
+    assert episodes_of(client, rep.info.run_id) == list(range(summary["repetitions"][0]["train_episodes"]))
 
 
 LOCAL_AUTH = """

@@ -26,6 +26,7 @@ from pathlib import Path
 import pytest
 import requests
 
+from tests.conftest import episodes_of
 from tests.servers import free_port
 
 pytestmark = pytest.mark.slow
@@ -256,7 +257,7 @@ def test_sweep_runs_on_several_nodes_tracked_behind_the_login(stack):
 
     mlflow.set_tracking_uri(stack.uri)
     for rep in reps:
-        assert len(client(stack).get_metric_history(rep.info.run_id, "train_return")) == 200
+        assert episodes_of(client(stack), rep.info.run_id) == list(range(200))
         local = Path(mlflow.artifacts.download_artifacts(rep.data.tags["model_uri.actor"],
                                                          dst_path=str(stack.root / rep.info.run_id)))
         assert any(p.name == "model.pt2" and p.stat().st_size > 0 for p in local.rglob("*")), list(local.rglob("*"))

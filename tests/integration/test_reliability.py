@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from tests.conftest import cli_env, run_cli
+from tests.conftest import cli_env, curve_of, run_cli
 from tests.integration.test_tune import FAST_SPACE, client_for, runs_by_kind, write_space
 from tests.servers import MlflowServer
 
@@ -44,7 +44,7 @@ def _sweep(tmp_path: Path, server: MlflowServer, name: str, extra: list[str]) ->
 
 def _wait_for_training(backend_uri: str, home: Path, experiment: str, driver: subprocess.Popen,
                        timeout: float = 300) -> None:
-    """Until a trial has checkpointed and its repetition runs hold train_return metrics (read
+    """Until a trial has checkpointed and its repetition runs hold a curve chunk (read
     from the backend store): a failure from here on restores from a checkpoint."""
     from mlflow import MlflowClient
 
@@ -56,14 +56,14 @@ def _wait_for_training(backend_uri: str, home: Path, experiment: str, driver: su
         checkpoints = list((home / "tune_results" / experiment).glob("*/checkpoint_*/trial.pt"))
         if exp is not None and checkpoints:
             runs = client.search_runs([exp.experiment_id], "tags.`pgservice.kind` = 'repetition'")
-            if any("train_return" in r.data.metrics for r in runs):
+            if any("pgservice.curve" in r.data.tags for r in runs):
                 return
         time.sleep(0.2)
     raise AssertionError("no checkpoint with training metrics appeared")
 
 
 def _check_complete(client, out: dict) -> list:
-    """Every run FINISHED; every repetition's train_return holds each episode exactly once."""
+    """Every run FINISHED; every repetition's series holds each episode exactly once."""
     assert len(out["trials"]) == 2 and all(t["status"] == "TERMINATED" for t in out["trials"]), out["trials"]
     exp = client.get_experiment_by_name(out["sweep"])
     runs = client.search_runs([exp.experiment_id], max_results=1000)
@@ -72,9 +72,9 @@ def _check_complete(client, out: dict) -> list:
     histories = []
     for t in out["trials"]:
         for rep in t["repetitions"]:
-            hist = client.get_metric_history(rep["mlflow_run_id"], "train_return")
-            assert sorted(m.step for m in hist) == list(range(rep["train_episodes"])), "lost or duplicated episodes"
-            histories.append(hist)
+            curve = curve_of(client, rep["mlflow_run_id"])
+            assert curve["episode"].tolist() == list(range(rep["train_episodes"])), "lost or duplicated episodes"
+            histories.append(curve)
     return runs, histories
 
 

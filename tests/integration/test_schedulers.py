@@ -19,7 +19,7 @@ import time
 import pytest
 import yaml
 
-from tests.conftest import cli_env, run_cli
+from tests.conftest import cli_env, episodes_of, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -59,7 +59,7 @@ def check_runs(client, out):
             assert run.info.status == "KILLED" and run.data.tags["pgservice.pruned"] == str(t["pruned_at_episode"])
         for rep in t["repetitions"]:
             r = client.get_run(rep["mlflow_run_id"])
-            steps = sorted(m.step for m in client.get_metric_history(r.info.run_id, "train_return"))
+            steps = episodes_of(client, r.info.run_id)
             assert steps == list(range(rep["train_episodes"])), (t["status"], rep["train_episodes"], steps[-3:])
             if rep["status"] == "pruned":
                 assert r.info.status == "KILLED" and r.data.tags["status"] == "pruned"

@@ -9,7 +9,7 @@ import pytest
 import torch
 import yaml
 
-from tests.conftest import run_cli
+from tests.conftest import episodes_of, run_cli
 from tests.integration.test_tune import FAST_SPACE
 from tests.servers import MlflowServer
 
@@ -42,8 +42,7 @@ def test_tune_over_http_and_model_from_server(server, tmp_path):
     assert sorted(kinds) == ["repetition", "repetition", "sweep", "trial", "trial"]
     assert all(r.info.status == "FINISHED" for r in runs)
     rep_id = out["trials"][0]["repetitions"][0]["mlflow_run_id"]
-    hist = client.get_metric_history(rep_id, "train_return")
-    assert len(hist) == out["trials"][0]["repetitions"][0]["train_episodes"]
+    assert episodes_of(client, rep_id) == list(range(out["trials"][0]["repetitions"][0]["train_episodes"]))
     import mlflow
 
     mlflow.set_tracking_uri(server.uri)

@@ -11,7 +11,7 @@ import pandas as pd
 import pytest
 import yaml
 
-from tests.conftest import run_cli
+from tests.conftest import episodes_of, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -98,8 +98,7 @@ def test_mlflow_hierarchy_sweep_trial_repetition(random_sweep):
             r = client.get_run(rep["mlflow_run_id"])
             assert r.data.tags["mlflow.parentRunId"] == run.info.run_id
             assert r.info.status == "FINISHED" and r.data.tags["status"] == rep["status"]
-            hist = client.get_metric_history(r.info.run_id, "train_return")
-            assert sorted(m.step for m in hist) == list(range(rep["train_episodes"]))
+            assert episodes_of(client, r.info.run_id) == list(range(rep["train_episodes"]))
             if rep["validations"]:
                 names = {a.path for a in client.list_artifacts(r.info.run_id, "validation")}
                 assert "validation/attempt_1_hist.png" in names
@@ -164,7 +163,7 @@ def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
         except Exception:  # noqa: BLE001 - the store may not exist yet
             continue
         reps = kinds.get("repetition", [])
-        if reps and any(client.get_metric_history(r.info.run_id, "train_return") for r in reps):
+        if reps and any("pgservice.curve" in r.data.tags for r in reps):
             break
     assert driver.poll() is None, driver.stderr.read().decode()[-3000:]
     os.killpg(driver.pid, signal.SIGKILL)
@@ -187,8 +186,7 @@ def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
     assert all(r.info.status == "FINISHED" for r in everything), [(r.info.run_name, r.info.status) for r in everything]
     for t in out["trials"]:  # resumed trials continued in the same runs: one entry per episode
         for rep in t["repetitions"]:
-            steps = [m.step for m in client.get_metric_history(rep["mlflow_run_id"], "train_return")]
-            assert sorted(steps) == list(range(rep["train_episodes"]))
+            assert episodes_of(client, rep["mlflow_run_id"]) == list(range(rep["train_episodes"]))
 
 
 def test_failed_trial_shows_failed_and_a_retried_trial_matches_an_uninterrupted_run(tmp_path):
@@ -230,8 +228,7 @@ def test_failed_trial_shows_failed_and_a_retried_trial_matches_an_uninterrupted_
     assert kinds["trial"][0].data.tags.get("pgservice.restored") == "1"
     retry = json.loads((tmp_path / "retry.json").read_text())
     for rep in retry["trials"][0]["repetitions"]:
-        steps = [m.step for m in client.get_metric_history(rep["mlflow_run_id"], "train_return")]
-        assert sorted(steps) == list(range(rep["train_episodes"]))
+        assert episodes_of(client, rep["mlflow_run_id"]) == list(range(rep["train_episodes"]))
 
 
 def test_trials_keep_tune_s_json_and_csv_results_and_no_tensorboard_files(random_sweep):
