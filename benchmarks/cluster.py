@@ -2,12 +2,17 @@
 
     python benchmarks/cluster.py nodes      # trials/minute: one Ray node of 2 CPUs vs two nodes of 1 CPU
     python benchmarks/cluster.py tracking   # `pgservice train` into the embedded store vs an MLflow server
+    python benchmarks/cluster.py tracking --cost [--base 6f59148] [--runs 3] [--modes plain,auth]
 
 `nodes` starts the Ray nodes with `ray start` (token auth, 127.0.0.1), runs the same small
 sweep against each topology with `pgservice tune --address`, and reports trials per minute.
 `tracking` runs the same `pgservice train` into the embedded sqlite store and into an
 `mlflow server` backed by a fresh PostgreSQL database on this machine, and compares wall
-time and the time the trainer waited for its tracking writer. Prints a table and JSON.
+time and the time the trainer waited for its tracking writer. `tracking --cost` is
+benchmarks/tracking_load.py's `cost`: the server's CPU (MLflow and PostgreSQL), per 1000
+episodes, split into the metric path and the floor, metric rows and store bytes of
+`pgservice train --repetitions 20 --budget 2000`, without and with MLflow's basic-auth app,
+against a base commit. Prints a table and JSON.
 """
 
 from __future__ import annotations
@@ -98,11 +103,31 @@ def tracking(args) -> dict:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    sys.path.insert(0, str(REPO / "benchmarks"))
+    import tracking_load
+
+    ap = tracking_load.Parser()
     ap.add_argument("mode", choices=["nodes", "tracking"])
     ap.add_argument("--num-samples", type=int, default=8)
-    ap.add_argument("--budget", type=int, default=3000)
+    ap.add_argument("--budget", type=int, default=None, help="[3000; with --cost, train's 2000]")
+    ap.add_argument("--cost", action="store_true", help="tracking: the server's cost (benchmarks/tracking_load.py cost)")
+    ap.add_argument("--base", default="6f59148")
+    ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--modes", type=lambda s: s.split(","), default=["plain", "auth"])
+    ap.add_argument("--repetitions", type=int, default=None)
+    ap.add_argument("--no-split", action="store_true")
+    ap.add_argument("--per-kind", action=argparse.BooleanOptionalAction, default=True)
     args = ap.parse_args()
+    if args.cost and args.mode != "tracking":
+        ap.error("--cost is an option of tracking")
+    if args.cost:
+        if args.runs < 1:
+            ap.error("--runs must be >= 1")
+        result = tracking_load.cost(args)
+        print(json.dumps(result, default=str))
+        return
+    if args.budget is None:
+        args.budget = 3000
     result = nodes(args) if args.mode == "nodes" else tracking(args)
     for k, v in result.items():
         print(f"{k:<24} {v}")

@@ -1,4 +1,7 @@
-"""Real servers for integration tests: an MLflow tracking server on loopback."""
+"""Real servers for integration tests and benchmarks: an MLflow tracking server on loopback
+(optionally MLflow's basic-auth app, optionally pinned to CPUs), a fresh PostgreSQL database,
+a Ray cluster; and the CPU seconds a process tree and the machine's PostgreSQL have used
+(read from /proc, for benchmarks/tracking_load.py)."""
 
 from __future__ import annotations
 
@@ -21,24 +24,39 @@ def free_port() -> int:
 class MlflowServer:
     """`mlflow server` with a given backend store and a proxied artifact root."""
 
-    def __init__(self, backend_uri: str, artifacts: Path, log: Path) -> None:
+    def __init__(self, backend_uri: str, artifacts: Path, log: Path, *, workers: int = 2,
+                 app_name: str | None = None, env: dict[str, str] | None = None, cpus: str | None = None) -> None:
+        """app_name: `--app-name` (e.g. "basic-auth", with env carrying MLFLOW_AUTH_CONFIG_PATH
+        and the admin's password; see basic_auth_env); cpus: a `taskset -c` list the server
+        and its workers are pinned to; env: extra variables of the server's environment."""
         self.port = free_port()
         self.uri = f"http://127.0.0.1:{self.port}"
         self.backend_uri, self.artifacts, self.log = backend_uri, artifacts, log
+        self.workers, self.app_name, self.env, self.cpus = workers, app_name, dict(env or {}), cpus
         self.proc: subprocess.Popen | None = None
+
+    @property
+    def pid(self) -> int:
+        """The server's pid (its uvicorn supervisor and workers are its descendants)."""
+        assert self.proc is not None, "not started"
+        return self.proc.pid
 
     def start(self, timeout: float = 120) -> MlflowServer:
         mlflow_bin = Path(sys.executable).with_name("mlflow")
         cmd = [str(mlflow_bin), "server", "--backend-store-uri", self.backend_uri,
                "--artifacts-destination", str(self.artifacts), "--serve-artifacts",
                "--host", "127.0.0.1", "--port", str(self.port),
-               "--allowed-hosts", f"127.0.0.1:{self.port},localhost:{self.port}", "--workers", "2"]
+               "--allowed-hosts", f"127.0.0.1:{self.port},localhost:{self.port}", "--workers", str(self.workers)]
+        if self.app_name:
+            cmd += ["--app-name", self.app_name]
+        if self.cpus is not None:
+            cmd = ["taskset", "-c", self.cpus, *cmd]  # taskset execs the server: same pid
         self.proc = subprocess.Popen(cmd, stdout=open(self.log, "ab"), stderr=subprocess.STDOUT,
                                      start_new_session=True,
                                      # The job runner (a dozen huey processes) serves GenAI evaluations,
                                      # which nothing here uses; on 2 cores it slows every test beside it.
                                      env={**os.environ, "GIT_PYTHON_REFRESH": "quiet",
-                                          "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false"})
+                                          "MLFLOW_SERVER_ENABLE_JOB_EXECUTION": "false", **self.env})
         deadline = time.time() + timeout
         while time.time() < deadline:
             if self.proc.poll() is not None:
@@ -66,6 +84,112 @@ class MlflowServer:
             except subprocess.TimeoutExpired:
                 os.killpg(self.proc.pid, 9)
                 self.proc.wait()
+
+    def create_user(self, username: str, password: str, admin: tuple[str, str]) -> None:
+        """A (non-admin) user of the basic-auth app, created by the admin."""
+        r = requests.post(f"{self.uri}/api/2.0/mlflow/users/create", json={"username": username, "password": password},
+                          auth=admin, timeout=30)
+        if r.status_code != 200:
+            raise RuntimeError(f"creating user {username}: HTTP {r.status_code} {r.text[:300]}")
+
+
+def basic_auth_env(directory: Path, database_uri: str, admin_password: str, *, cache_ttl_seconds: int = 60,
+                   default_permission: str = "READ", admin_username: str = "admin") -> dict[str, str]:
+    """The environment of an `mlflow server --app-name basic-auth`: its auth ini written under
+    directory as docker/mlflow-entrypoint.sh writes it, plus MLflow 3.18's credential cache
+    (`auth_cache_ttl_seconds`, mlflow/server/auth/config.py; 0 = off, MLflow's default)."""
+    import secrets
+
+    directory.mkdir(parents=True, exist_ok=True)
+    ini = directory / "basic_auth.ini"
+    ini.write_text("[mlflow]\n"
+                   f"default_permission = {default_permission}\n"
+                   f"database_uri = {database_uri}\n"
+                   f"admin_username = {admin_username}\n"
+                   "authorization_function = mlflow.server.auth:authenticate_request_basic_auth\n"
+                   f"auth_cache_ttl_seconds = {int(cache_ttl_seconds)}\n")
+    return {"MLFLOW_AUTH_CONFIG_PATH": str(ini), "MLFLOW_AUTH_ADMIN_PASSWORD": admin_password,
+            "MLFLOW_FLASK_SERVER_SECRET_KEY": secrets.token_urlsafe(32)}
+
+
+# -- CPU seconds from /proc -----------------------------------------------------------------
+
+_TICK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+
+def _stat(pid: int) -> tuple[int, float, float] | None:
+    """(ppid, own utime+stime, cutime+cstime of its reaped children) in seconds; None if gone."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            text = f.read()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()  # after "pid (comm) ": field 3 (state) onwards
+    ppid = int(fields[1])
+    utime, stime, cutime, cstime = (int(x) for x in fields[11:15])  # fields 14..17
+    return ppid, (utime + stime) / _TICK, (cutime + cstime) / _TICK
+
+
+def _children_map() -> dict[int, list[int]]:
+    out: dict[int, list[int]] = {}
+    for name in os.listdir("/proc"):
+        if name.isdigit():
+            st = _stat(int(name))
+            if st is not None:
+                out.setdefault(st[0], []).append(int(name))
+    return out
+
+
+def tree_cpu_seconds(pid: int) -> float:
+    """CPU seconds of a process tree: the process and its live descendants (utime+stime),
+    plus the children each of them reaped (cutime+cstime). 0.0 if the process is gone."""
+    children = _children_map()
+    total, todo, seen = 0.0, [pid], set()
+    while todo:
+        p = todo.pop()
+        if p in seen:
+            continue
+        seen.add(p)
+        st = _stat(p)
+        if st is None:
+            continue
+        total += st[1] + st[2]
+        todo.extend(children.get(p, []))
+    return total
+
+
+class PostgresCpu:
+    """CPU seconds of this machine's PostgreSQL: the postmaster (its own, and its reaped
+    backends' cutime+cstime) plus its live backends and helpers. The postmaster is the parent
+    of the backend serving a `SELECT pg_backend_pid()`. All databases count: run nothing else
+    against this PostgreSQL while measuring. `database(name)`: the CPU of the live backends
+    connected to one database (pooled connections live as long as the server)."""
+
+    def __init__(self) -> None:
+        import psycopg2
+
+        admin = PostgresDatabase().admin
+        self._conn = psycopg2.connect(**admin)
+        self._conn.autocommit = True
+        with self._conn.cursor() as cur:
+            cur.execute("SELECT pg_backend_pid()")
+            backend = cur.fetchone()[0]
+        st = _stat(backend)
+        if st is None:
+            raise RuntimeError("cannot read the PostgreSQL backend's /proc entry (another host or container?)")
+        self.postmaster = st[0]
+
+    def seconds(self) -> float:
+        return tree_cpu_seconds(self.postmaster)
+
+    def database(self, name: str) -> float:
+        with self._conn.cursor() as cur:
+            cur.execute("SELECT pid FROM pg_stat_activity WHERE datname = %s", (name,))
+            pids = [row[0] for row in cur.fetchall()]
+        return sum(st[1] + st[2] for st in map(_stat, pids) if st is not None)
+
+    def close(self) -> None:
+        self._conn.close()
 
 
 class PostgresDatabase:
@@ -96,6 +220,21 @@ class PostgresDatabase:
 
     def drop(self) -> None:
         self._execute(f'DROP DATABASE IF EXISTS "{self.name}" WITH (FORCE)')
+
+    def query(self, sql: str, params: tuple = ()) -> list[tuple]:
+        """Rows of a query in this database."""
+        import psycopg2
+
+        conn = psycopg2.connect(**{**self.admin, "dbname": self.name})
+        try:
+            with conn.cursor() as cur:
+                cur.execute(sql, params)
+                return cur.fetchall()
+        finally:
+            conn.close()
+
+    def size_bytes(self) -> int:
+        return int(self.query("SELECT pg_database_size(current_database())")[0][0])
 
 
 class RayCluster:
