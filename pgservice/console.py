@@ -13,6 +13,9 @@ def quiet(verbose: bool) -> None:
         return
     os.environ.setdefault("MLFLOW_LOGGING_LEVEL", "WARNING")
     os.environ.setdefault("MLFLOW_ENABLE_ARTIFACTS_PROGRESS_BAR", "false")
+    # MLflow prints a run's URL when it ends, reading the run back first (a request a run);
+    # pgservice prints its own links.
+    os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 
 
 def resume_command(spec) -> str:

@@ -53,13 +53,17 @@ def return_histogram(returns: np.ndarray, threshold: float, title: str):
 
 
 def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax: bool,
-                    metrics: dict[str, float] | None = None) -> str:
-    """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI.
+                    metrics: dict[str, float] | None = None,
+                    known: tuple[str, dict[str, str]] | None = None) -> tuple[str, list]:
+    """Log an exported MLP as an MLflow pytorch model of run_id; returns its model URI and
+    the model's metrics (MLflow Metric entities of the run carrying the model's id), for the
+    caller to log with the run's next log_batch.
 
     The logged model is made in the run's own experiment (MLflow would put a model logged by
     run id into the active experiment, `Default` in a process that never set one), carries the
-    run's params, is linked to the run as one of its outputs, and holds `metrics` (the
-    repetition's final validation figures) as its own.
+    run's params (known: (experiment id, params), else read from the run), is linked to the
+    run as one of its outputs, and holds `metrics` (the repetition's final validation
+    figures) as its own once they are logged.
     """
     import mlflow
     import mlflow.pytorch
@@ -73,9 +77,12 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     example = np.zeros((8, tensors[0].shape[0]), dtype=np.float32)
     mlflow.set_tracking_uri(tracking_uri)
     client = mlflow.MlflowClient(tracking_uri)
-    run = client.get_run(run_id)
-    model = mlflow.initialize_logged_model(name=name, source_run_id=run_id, experiment_id=run.info.experiment_id,
-                                           params=dict(run.data.params), model_type="pgservice-" + name)
+    if known is None:
+        run = client.get_run(run_id)
+        known = (run.info.experiment_id, dict(run.data.params))
+    experiment_id, params = known
+    model = mlflow.initialize_logged_model(name=name, source_run_id=run_id, experiment_id=experiment_id,
+                                           params=dict(params), model_type="pgservice-" + name)
     with _export_once():
         info = mlflow.pytorch.log_model(
             module,
@@ -89,11 +96,8 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
             validate_serving_input=False,
         )
     client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
-    if metrics:
-        ts = int(time.time() * 1000)
-        client.log_batch(run_id, metrics=[Metric(k, float(v), ts, 0, model_id=model.model_id)
-                                          for k, v in metrics.items()])
-    return info.model_uri
+    ts = int(time.time() * 1000)
+    return info.model_uri, [Metric(k, float(v), ts, 0, model_id=model.model_id) for k, v in (metrics or {}).items()]
 
 
 @contextmanager

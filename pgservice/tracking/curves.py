@@ -110,8 +110,11 @@ class CurveStore:
     """Writes runs' series through an MlflowClient (in the tracking writer process), keeping
     each run's manifest and the tables it wrote (a merge then downloads nothing it wrote)."""
 
-    def __init__(self, client: Any) -> None:
+    def __init__(self, client: Any, defer: Any = None) -> None:
         self.client = client
+        # How the manifest tag is written: defer(run_id, tags=...) (RunStore.defer: with the
+        # run's next write, before any barrier is answered), else set_tag at once.
+        self.defer = defer
         self.manifests: dict[str, Manifest] = {}  # run id -> its manifest as MLflow holds it
         self.tables: dict[str, dict[str, Any]] = {}  # run id -> artifact path -> table
         self.cut_next_upload = False  # the kill-upload fault (orchestration/fault_injection.py)
@@ -179,7 +182,10 @@ class CurveStore:
         return path
 
     def _set(self, run_id: str, manifest: Manifest) -> None:
-        self.client.set_tag(run_id, Tag.CURVE, manifest.to_tag())
+        if self.defer is not None:
+            self.defer(run_id, tags={Tag.CURVE: manifest.to_tag()})
+        else:
+            self.client.set_tag(run_id, Tag.CURVE, manifest.to_tag())
         self.manifests[run_id] = manifest
 
     def _table(self, run_id: str, path: str):

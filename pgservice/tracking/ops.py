@@ -21,6 +21,9 @@ from pgservice.tracking.schema import Tag
 
 METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
 PARAM_BATCH = 100  # and on params
+TAG_BATCH = 100  # and on tags (and 1000 entities in all)
+# A run's deferred writes (RunStore.defer) wait at most this long for a write to go with.
+DEFER_SECONDS = 30.0
 
 # One metric point as the reporter builds it: (name, value, timestamp ms, step).
 MetricPoint = tuple[str, float, int, int]
@@ -40,6 +43,11 @@ class RunStore:
         self.experiments: dict[str, str] = {}
         self.retrying = False  # the op being applied was tried before (CreateRun looks for its token)
         self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
+        self.params: dict[str, dict[str, str]] = {}  # run id -> its params, as created or adopted
+        self.experiment_of: dict[str, str] = {}  # run id -> its experiment id
+        # Per run id: params, tags and metrics (MLflow entities) that go with the run's next
+        # log_batch, and when the first of them was deferred (see defer()).
+        self.deferred: dict[str, dict[str, Any]] = {}
         self._curves: Any = None
 
     @property
@@ -48,18 +56,62 @@ class RunStore:
         if self._curves is None:
             from pgservice.tracking.curves import CurveStore
 
-            self._curves = CurveStore(self.client)
+            self._curves = CurveStore(self.client, self.defer)
         return self._curves
 
-    def log_metrics(self, parts: list[tuple[str, list[MetricPoint]]]) -> None:
-        """Metric points into runs ((run id, points), in order), by MLflow's log_batch: one
-        request a run and 1000 points."""
+    def defer(self, run_id: str, *, params: dict[str, str] | None = None, tags: dict[str, str] | None = None,
+              metrics: list | None = None) -> None:
+        """Writes that need not be a request of their own: they go with the run's next
+        log_batch (its metrics or tags), or before the run ends, before the writer answers a
+        barrier or stops, and after DEFER_SECONDS at the latest (flush). The tracking server
+        pays ~10 ms of CPU a request whatever it holds: a run's params, a curve's manifest
+        and a model's URI and metrics each cost one otherwise."""
+        import time
+
+        held = self.deferred.setdefault(run_id, {"params": {}, "tags": {}, "metrics": [], "since": time.monotonic()})
+        held["params"].update(params or {})
+        held["tags"].update(tags or {})
+        held["metrics"].extend(metrics or [])
+
+    def write(self, run_id: str, metrics: list | None = None, tags: dict[str, str] | None = None) -> None:
+        """One log_batch (or as few as MLflow's limits allow) of these metrics (entities) and
+        tags with what is deferred for the run; the deferred writes are done once it returns."""
+        from mlflow.entities import Param, RunTag
+
+        held = self.deferred.get(run_id)
+        params = dict(held["params"]) if held else {}
+        all_tags = {**(held["tags"] if held else {}), **(tags or {})}
+        items = (held["metrics"] if held else []) + list(metrics or [])
+        p = [Param(k, v) for k, v in params.items()]
+        t = [RunTag(k, v) for k, v in all_tags.items()]
+        first = True
+        while first or p or t or items:
+            bp, p = p[:PARAM_BATCH], p[PARAM_BATCH:]
+            bt, t = t[:TAG_BATCH], t[TAG_BATCH:]
+            room = METRIC_BATCH - len(bp) - len(bt)
+            bm, items = items[:room], items[room:]
+            if bp or bt or bm:
+                self.client.log_batch(run_id, metrics=bm, params=bp, tags=bt)
+            first = False
+        self.deferred.pop(run_id, None)
+
+    def flush(self, run_id: str | None = None, older_than: float | None = None) -> None:
+        """Write what is deferred: for one run, for all, or for those waiting longer than older_than s."""
+        import time
+
+        now = time.monotonic()
+        for rid in [run_id] if run_id is not None else list(self.deferred):
+            held = self.deferred.get(rid)
+            if held is not None and (older_than is None or now - held["since"] >= older_than):
+                self.write(rid)
+
+    def log_metrics(self, parts: list[tuple[str, list[MetricPoint], dict[str, str] | None]]) -> None:
+        """Metric points (and tags) into runs ((run id, points, tags), in order), by MLflow's
+        log_batch: one request a run (and 1000 entities), with what is deferred for the run."""
         from mlflow.entities import Metric
 
-        for run_id, points in parts:
-            items = [Metric(k, v, ts, step) for k, v, ts, step in points]
-            for i in range(0, len(items), METRIC_BATCH):
-                self.client.log_batch(run_id, metrics=items[i : i + METRIC_BATCH])
+        for run_id, points, tags in parts:
+            self.write(run_id, metrics=[Metric(k, v, ts, step) for k, v, ts, step in points], tags=tags)
 
     def experiment_id(self, name: str) -> str:
         if name not in self.experiments:
@@ -91,8 +143,6 @@ class CreateRun(Op):
     params: dict[str, str]
 
     def apply(self, store: RunStore) -> None:
-        from mlflow.entities import Param
-
         token = self.tags.setdefault(Tag.CREATE_TOKEN, uuid.uuid4().hex)  # kept in the op across retries
         tags = dict(self.tags)
         if self.parent is not None:
@@ -110,9 +160,10 @@ class CreateRun(Op):
             # the run ends and delete any second run carrying the token.
             store.recheck[self.key] = (exp_id, token)
         store.runs[self.key] = run.info.run_id
-        items = [Param(k, v) for k, v in self.params.items()]
-        for i in range(0, len(items), PARAM_BATCH):
-            store.client.log_batch(run.info.run_id, params=items[i : i + PARAM_BATCH])
+        store.params[run.info.run_id] = dict(self.params)
+        store.experiment_of[run.info.run_id] = exp_id
+        # The params go with the run's first log_batch (RunStore.defer).
+        store.defer(run.info.run_id, params=self.params)
 
 
 @dataclass
@@ -137,6 +188,8 @@ class AdoptRun(NameRun):
         super().apply(store)
         client = store.client
         run = client.get_run(self.run_id)
+        store.params[self.run_id] = dict(run.data.params)
+        store.experiment_of[self.run_id] = run.info.experiment_id
         store.adopted_tags[self.key] = {k: v for k, v in run.data.tags.items() if k.startswith(Tag.ADOPTED_PREFIXES)}
         store.curves.adopt(self.run_id, run.data.tags.get(Tag.CURVE))
         # The latest step of every metric: a restored trial does not send those steps again.
@@ -159,18 +212,20 @@ class PurgeRuns(Op):
         for run in store.client.search_runs([store.experiment_id(self.experiment)], filter_string=query,
                                             max_results=10000):
             store.client.delete_run(run.info.run_id)
+            store.deferred.pop(run.info.run_id, None)
 
 
 @dataclass
 class LogMetrics(Op):
-    """Metric points (RunStore.log_metrics)."""
+    """Metric points (RunStore.log_metrics), and tags written in the same request."""
 
     label: ClassVar[str] = "metrics"
     key: str
     metrics: list[MetricPoint]
+    tags: dict[str, str] | None = None
 
     def apply(self, store: RunStore) -> None:
-        store.log_metrics([(store.runs[self.key], self.metrics)])
+        store.log_metrics([(store.runs[self.key], self.metrics, self.tags)])
 
     @property
     def parts(self) -> list[LogMetrics]:  # as LogMetricsMany's: what merge_metrics joins
@@ -189,7 +244,7 @@ class LogMetricsMany(Op):
     parts: list[LogMetrics]
 
     def apply(self, store: RunStore) -> None:
-        store.log_metrics([(store.runs[p.key], p.metrics) for p in self.parts])
+        store.log_metrics([(store.runs[p.key], p.metrics, p.tags) for p in self.parts])
 
     def points(self) -> int:
         return sum(len(p.metrics) for p in self.parts)
@@ -249,6 +304,17 @@ class TruncateCurve(Op):
 
 
 @dataclass
+class Flush(Op):
+    """Write what is deferred (RunStore.defer): every run's, or what waited older_than s."""
+
+    label: ClassVar[str] = "flush"
+    older_than: float | None = None
+
+    def apply(self, store: RunStore) -> None:
+        store.flush(older_than=self.older_than)
+
+
+@dataclass
 class CutNextUpload(Op):
     """The reliability tests' `kill-upload` fault (orchestration/fault_injection.py): the
     writer's next curve chunk is uploaded half, then the trial's process and the writer die."""
@@ -268,9 +334,7 @@ class SetTags(Op):
     tags: dict[str, str]
 
     def apply(self, store: RunStore) -> None:
-        from mlflow.entities import RunTag
-
-        store.client.log_batch(store.runs[self.key], tags=[RunTag(k, v) for k, v in self.tags.items()])
+        store.write(store.runs[self.key], tags=self.tags)
 
 
 @dataclass
@@ -340,8 +404,11 @@ class LogModel(Op):
     def apply(self, store: RunStore) -> None:
         from pgservice.tracking.artifacts import log_torch_model
 
-        uri = log_torch_model(store.uri, store.runs[self.key], self.name, self.tensors, self.softmax, self.metrics)
-        SetTags(self.key, {Tag.model_uri(self.name): uri}).apply(store)
+        run_id = store.runs[self.key]
+        known = (store.experiment_of[run_id], store.params[run_id]) if run_id in store.params else None
+        uri, metrics = log_torch_model(store.uri, run_id, self.name, self.tensors, self.softmax, self.metrics, known)
+        # The URI tag and the model's metrics go with the run's next write (its end at the latest).
+        store.defer(run_id, tags={Tag.model_uri(self.name): uri}, metrics=metrics)
 
 
 @dataclass
@@ -354,6 +421,7 @@ class EndRun(Op):
 
     def apply(self, store: RunStore) -> None:
         if self.key in store.runs:
+            store.flush(store.runs[self.key])
             store.client.set_terminated(store.runs[self.key], self.status)
             if self.key in store.recheck:
                 _drop_duplicates(store, self.key, *store.recheck[self.key])

@@ -302,9 +302,6 @@ class MlflowReporter:
         if result.validations:
             metrics.append((Metric.VALIDATION_BEST, max(result.validations), ts, 0))
             metrics.append((Metric.VALIDATION_LAST, result.validations[-1], ts, 0))
-        self.pending[key] += metrics
-        self._flush(key)
-        self._emit(SetTags(key, {Tag.STATUS: result.status, Tag.REASON: result.reason or ""}))
         if self.log_models:
             held = self.logged_tags.get(key, {})
             # The logged models' own metrics: how the repetition ended.
@@ -314,6 +311,11 @@ class MlflowReporter:
                 self._emit(LogModel(key, "actor", mlp_tensors(event.actor), has_softmax(event.actor), own))
             if event.critic is not None and Tag.model_uri("critic") not in held:
                 self._emit(LogModel(key, "critic", mlp_tensors(event.critic), False, own))
+        # The series' points not sent yet, the end's metrics and status tags: one request
+        # (the models' URIs and metrics go with it: RunStore.defer).
+        self._emit(LogMetrics(key, self.pending[key] + metrics,
+                              {Tag.STATUS: result.status, Tag.REASON: result.reason or ""}))
+        self.pending[key] = []
         self._emit(EndRun(key, "FINISHED"))
         self.open.discard(key)
         self.seconds += time.perf_counter() - started
@@ -355,8 +357,8 @@ class MlflowReporter:
         out = []
         for op in self.queued:
             if isinstance(op, LogMetrics) and op.key in self.logged_steps:
-                op = LogMetrics(op.key, self._not_logged(op.key, op.metrics))
-                if not op.metrics:
+                op = LogMetrics(op.key, self._not_logged(op.key, op.metrics), op.tags)
+                if not op.metrics and not op.tags:
                     continue
             out.append(op)
         for op in merge_metrics(out):  # consecutive metrics (all repetitions') in one write

@@ -22,7 +22,7 @@ import queue
 import time
 from dataclasses import dataclass, field
 
-from pgservice.tracking.ops import MERGE_POINTS, METRIC_OPS, Op, RunStore, SetTags, merge_metrics
+from pgservice.tracking.ops import DEFER_SECONDS, MERGE_POINTS, METRIC_OPS, Flush, Op, RunStore, SetTags, merge_metrics
 from pgservice.tracking.retry import RetryingApplier, default_retry_seconds
 
 
@@ -33,6 +33,7 @@ class TrackingError(RuntimeError):
 @dataclass
 class _Barrier:
     token: int
+    flush: bool = True  # write what is deferred (RunStore.defer) before answering
 
 
 @dataclass
@@ -102,7 +103,7 @@ class TrackingWriter:
     def ask(self) -> int:
         """A barrier not waited for: its token, for answered()."""
         self._barriers += 1
-        self._inbox.put(_Barrier(self._barriers))
+        self._inbox.put(_Barrier(self._barriers, flush=False))
         return self._barriers
 
     def answered(self, token: int, wait: bool = False, timeout: float | None = None) -> dict[str, str] | None:
@@ -282,13 +283,19 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
     # otherwise retry each HTTP call for ~4 minutes by itself, and wait 120 s on a server that hangs.
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
     os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
+    # Ending a run would otherwise first read it back (one request a run) to print its URL.
+    os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
     applier = RetryingApplier(RunStore(tracking_uri), retry_seconds, parent_pid)
     store = applier.store
     record = _Recorder(os.environ[RECORD_ENV]) if os.environ.get(RECORD_ENV) else None
     held = None  # a message read ahead while merging metrics, applied next
+    checked = time.monotonic()
     while True:
         if tick is not None:
             tick()
+        if store.deferred and time.monotonic() - checked >= 5.0:  # deferred writes wait DEFER_SECONDS at most
+            checked = time.monotonic()
+            applier.apply(Flush(older_than=DEFER_SECONDS))
         if held is not None:
             message, held = held, None
         else:
@@ -305,6 +312,8 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
             for op in merged:
                 applier.apply(op)
             continue
+        if (isinstance(message, _Stop) or (isinstance(message, _Barrier) and message.flush)) and store.deferred:
+            applier.apply(Flush())  # what a barrier answers for is written, deferred writes too
         if isinstance(message, _Stop):
             outbox.put(WriterState(None, dict(store.runs), list(applier.errors), stopped=True,
                                    experiments=dict(store.experiments)))

@@ -42,7 +42,7 @@ def test_every_logged_model_replays_its_own_weights(store):
     for seed, sizes, softmax in cases:
         run_id = client.create_run(experiment_id).info.run_id
         tensors = _mlp(seed, sizes)
-        logged.append((artifacts.log_torch_model(uri, run_id, "actor", tensors, softmax), tensors, softmax))
+        logged.append((artifacts.log_torch_model(uri, run_id, "actor", tensors, softmax)[0], tensors, softmax))
     # one trace per architecture: 4-64-2 with and without softmax, 4-64-1, 4-32-32-3 softmax
     assert len(artifacts._PROGRAMS) == 4
     rng = np.random.default_rng(0)
@@ -73,7 +73,7 @@ def test_the_warm_up_traces_the_architectures_to_come(store, monkeypatch):
     x = torch.as_tensor(np.random.default_rng(1).normal(size=(6, 4)).astype(np.float32))
     for seed, sizes, softmax in [(10, (4, 64, 2), True), (11, (4, 64, 1), False)]:
         tensors = _mlp(seed, sizes)
-        model_uri = artifacts.log_torch_model(uri, client.create_run(experiment_id).info.run_id, "m", tensors, softmax)
+        model_uri = artifacts.log_torch_model(uri, client.create_run(experiment_id).info.run_id, "m", tensors, softmax)[0]
         with torch.no_grad():
             np.testing.assert_allclose(mlflow.pytorch.load_model(model_uri)(x).numpy(),
                                        export_mlp(tensors, softmax)(x).numpy(), rtol=1e-6, atol=1e-6)
