@@ -1,7 +1,8 @@
 #!/bin/bash
 # The compose `mlflow` service: MLflow's basic-auth app with its user store on the stack's
 # PostgreSQL. Writes the auth config (MLFLOW_AUTH_CONFIG_PATH) from the environment, refuses
-# to start without an admin password or with MLflow's old default one, then runs "$@"
+# to start without an admin password or with MLflow's old default one, turns MLflow's login
+# cache on (MLFLOW_AUTH_CACHE_TTL_SECONDS, default 60; 0 turns it off), then runs "$@"
 # (`mlflow server --app-name basic-auth ...`).
 set -euo pipefail
 say() { echo "mlflow-entrypoint: $*" >&2; }
@@ -25,6 +26,9 @@ default_permission = ${MLFLOW_AUTH_DEFAULT_PERMISSION:-READ}
 database_uri = ${MLFLOW_AUTH_DATABASE_URI}
 admin_username = ${MLFLOW_ADMIN_USERNAME:-admin}
 authorization_function = mlflow.server.auth:authenticate_request_basic_auth
+# A login's PBKDF2 check once per user, password and worker every TTL, not on every request
+# (README, "Sizing the tracking server"); a changed password reaches other workers within it.
+auth_cache_ttl_seconds = ${MLFLOW_AUTH_CACHE_TTL_SECONDS:-60}
 INI
 export MLFLOW_AUTH_CONFIG_PATH
 # The UI's CSRF protection needs one secret key for all the server's workers: docker/.env's,

@@ -188,12 +188,42 @@ def test_a_repetition_shows_its_training_curve_and_validation_histogram(page, ui
     exp_id, sweep_runs = runs["pgservice-tune-reinforce"]
     rep = next(r for r in _by_kind(sweep_runs, "repetition") if r.data.metrics.get("validation_attempts"))
     page.goto(f"{ui}/#/experiments/{exp_id}/runs/{rep.info.run_id}/model-metrics{ML}")
-    page.get_by_text("train_return", exact=True).first.wait_for()
-    _wait_for_chart(page, "train_return")
+    page.get_by_text("train_return_mean", exact=True).first.wait_for()
+    _wait_for_chart(page, "train_return_mean")
     page.goto(f"{ui}/#/experiments/{exp_id}/runs/{rep.info.run_id}/artifacts{ML}")
     page.get_by_text("validation", exact=True).first.click()
     page.get_by_text("attempt_1_hist.png", exact=True).first.click()
     _wait_for_image(page)
+    # the per-episode series, among the run's artifacts (tracking/curves.py)
+    page.get_by_text("curve", exact=True).first.click()
+    page.get_by_text("episodes.parquet", exact=True).first.wait_for()
+
+
+# Lines a plotly chart has drawn with points: one per curve shown.
+_DRAWN_LINES = """() => [...document.querySelectorAll('.js-plotly-plot path.js-line')]
+    .filter(p => (p.getAttribute('d') || '').split(/[LM]/).length > 3).length"""
+
+
+def test_two_repetitions_learning_curves_compare_in_one_chart(page, ui, store):
+    """MLflow's compare-runs metric chart of two repetitions draws both learning curves
+    (train_return_mean), each under its run's name."""
+    import json
+    from urllib.parse import quote
+
+    _, runs, _ = store
+    exp_id, ablation_runs = runs["pgservice-ablation"]
+    reps = _by_kind(ablation_runs, "repetition")[:2]
+    assert len(reps) == 2 and all("train_return_mean" in r.data.metrics for r in reps)
+    ids = [r.info.run_id for r in reps]
+    query = {"runs": json.dumps(ids), "metric": json.dumps("train_return_mean"), "experiments": json.dumps([exp_id]),
+             "plot_metric_keys": json.dumps(["train_return_mean"]), "x_axis": "step", "y_axis_scale": "linear",
+             "line_smoothness": "1", "show_point": "false", "deselected_curves": "[]",
+             "last_linear_y_axis_range": "[]", "plot_layout": "{}"}
+    page.goto(f"{ui}/#/metric/train_return_mean?" + "&".join(f"{k}={quote(v)}" for k, v in query.items()))
+    page.wait_for_function(f"() => ({_DRAWN_LINES})() >= 2", polling=250)
+    legend = page.locator(".js-plotly-plot .legendtext").all_inner_texts()
+    for rep in reps:
+        assert any(rep.info.run_name in t or t in rep.info.run_name for t in legend if t), (legend, rep.info.run_name)
 
 
 def test_the_experiments_models_and_the_registered_version(page, ui, store):

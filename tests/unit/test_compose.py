@@ -218,6 +218,11 @@ def test_the_mlflow_entrypoint_writes_the_user_store_config(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "database_uri = postgresql+psycopg2://mlflow:pw@postgres:5432/mlflow" in proc.stdout
     assert "admin_username = admin" in proc.stdout and "admin=a-long-enough-password" in proc.stdout
+    # the login cache on, as MLflow itself reads the file (fails if MLflow renames the key)
+    read = subprocess.run([sys.executable, "-c", "from mlflow.server.auth.config import read_auth_config as r; "
+                           "print(r().auth_cache_ttl_seconds)"], capture_output=True, text=True, timeout=60,
+                          env={**os.environ, "MLFLOW_AUTH_CONFIG_PATH": str(tmp_path / "auth" / "basic_auth.ini")})
+    assert read.stdout.strip() == "60", read.stderr[-2000:]
     assert oct((tmp_path / "auth" / "basic_auth.ini").stat().st_mode & 0o777) == "0o600"
 
 

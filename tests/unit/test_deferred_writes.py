@@ -1,0 +1,81 @@
+"""RunStore.defer (tracking/ops.py): what need not be a request of its own goes with the run's
+next log_batch, and is in MLflow before the run ends, a flushing barrier is answered, or
+the writer stops. Against a real sqlite store and a real tracking-writer process."""
+
+from __future__ import annotations
+
+import pytest
+
+from pgservice.tracking.ops import CreateRun, EndRun, LogMetrics, RunStore, SetTags
+from pgservice.tracking.writer import TrackingWriter
+
+PARAMS = {f"p{i}": str(i) for i in range(60)}
+
+
+@pytest.fixture()
+def uri(tmp_path):
+    return f"sqlite:///{tmp_path / 'mlflow.db'}"
+
+
+def _count_batches(store: RunStore) -> list:
+    """The log_batch calls the store's (real) client makes, recorded as they pass."""
+    calls = []
+    real = store.client.log_batch
+
+    def log_batch(run_id, metrics=(), params=(), tags=(), **kw):
+        calls.append((len(metrics), len(params), len(tags)))
+        return real(run_id, metrics=metrics, params=params, tags=tags, **kw)
+
+    store.client.log_batch = log_batch
+    return calls
+
+
+def test_params_go_with_the_runs_first_write_in_one_request(uri):
+    store = RunStore(uri)
+    calls = _count_batches(store)
+    CreateRun("rep0", "e", None, "r", {"a": "1"}, PARAMS).apply(store)
+    run_id = store.runs["rep0"]
+    assert store.client.get_run(run_id).data.params == {} and calls == []
+    LogMetrics("rep0", [("m", 1.0, 5, 0), ("m", 2.0, 5, 1)], {"status": "solved"}).apply(store)
+    run = store.client.get_run(run_id)
+    assert run.data.params == PARAMS and run.data.tags["status"] == "solved" and run.data.metrics["m"] == 2.0
+    assert calls == [(2, 60, 1)] and not store.deferred
+
+
+def test_deferred_writes_are_done_before_the_run_ends(uri):
+    store = RunStore(uri)
+    CreateRun("rep0", "e", None, "r", {}, PARAMS).apply(store)
+    run_id = store.runs["rep0"]
+    store.defer(run_id, tags={"model_uri.actor": "models:/m-1"})
+    EndRun("rep0", "FINISHED").apply(store)
+    run = store.client.get_run(run_id)
+    assert run.info.status == "FINISHED" and run.data.params == PARAMS
+    assert run.data.tags["model_uri.actor"] == "models:/m-1"
+
+
+def test_a_write_larger_than_one_batch_is_split_within_mlflows_limits(uri):
+    store = RunStore(uri)
+    calls = _count_batches(store)
+    CreateRun("rep0", "e", None, "r", {}, {f"p{i}": "x" for i in range(150)}).apply(store)
+    SetTags("rep0", {f"t{i}": "y" for i in range(120)}).apply(store)
+    LogMetrics("rep0", [("m", float(i), 5, i) for i in range(2500)]).apply(store)
+    assert all(p <= 100 and t <= 100 and m + p + t <= 1000 for m, p, t in calls), calls
+    run = store.client.get_run(store.runs["rep0"])
+    assert len(run.data.params) == 150 and sum(k.startswith("t") for k in run.data.tags) == 120
+    assert len(store.client.get_metric_history(run.info.run_id, "m")) == 2500
+
+
+def test_a_barrier_answers_once_the_deferred_writes_are_in_mlflow(uri):
+    from mlflow import MlflowClient
+
+    writer = TrackingWriter(uri, retry_seconds=10)
+    try:
+        writer.send(CreateRun("rep0", "e", None, "r", {}, PARAMS))
+        token = writer.ask()  # answered without flushing: the run exists, its params wait
+        runs = writer.answered(token, wait=True, timeout=120)
+        run_id = runs["rep0"]
+        assert MlflowClient(uri).get_run(run_id).data.params == {}
+        writer.barrier(timeout=120)
+        assert MlflowClient(uri).get_run(run_id).data.params == PARAMS
+    finally:
+        writer.close(timeout=120)
