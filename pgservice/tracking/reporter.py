@@ -38,6 +38,7 @@ from pgservice.tracking.curves import CHUNK_SECONDS
 from pgservice.tracking.curves import FORMAT as CURVE_FORMAT
 from pgservice.tracking.ops import (
     METRIC_BATCH,
+    METRIC_OPS,
     AdoptRun,
     CreateRun,
     EndRun,
@@ -45,6 +46,7 @@ from pgservice.tracking.ops import (
     LogDict,
     LogHistogram,
     LogMetrics,
+    LogMetricsMany,
     LogModel,
     MetricPoint,
     NameRun,
@@ -61,7 +63,10 @@ from pgservice.tracking.writer import TrackingWriter
 SET = "set"  # the writer's key of the set's (or trial's) run; repetitions are rep<i>
 # A Tune trial's held-back writes go to its writer at most this often between commits (the
 # tracking server pays per request: a trial's marks come several times a second).
-SEND_SECONDS = 5.0
+SEND_SECONDS = 10.0
+# `pgservice train`: the repetitions' metric points go to the writer at most this often (and
+# at 1000 points, and when a repetition ends), so the MLflow UI follows a long run.
+FLUSH_SECONDS = 30.0
 # Set to 1: also log every training episode's return as the metric `train_return` (step =
 # episode index), as pgservice did before the Parquet series: ~150 us of tracking-server CPU
 # a point. For comparing with runs of that time; off by default.
@@ -114,6 +119,7 @@ class MlflowReporter:
         self.since: dict[str, list[float]] = {k: [0.0, 0] for k in self.keys}
         self.last_chunk = time.monotonic()
         self.last_send = float("-inf")
+        self.last_flush = time.monotonic()
         self.committed_chunks = 0  # curve chunks the last commit wrote
 
     # -- opening the run tree ---------------------------------------------------------------
@@ -246,6 +252,10 @@ class MlflowReporter:
                     out.append((name, float(value), ts, step))
             if len(out) >= METRIC_BATCH:
                 self._flush(key)
+        if not self.deferred and time.monotonic() - self.last_flush >= FLUSH_SECONDS:
+            self.last_flush = time.monotonic()
+            for key in self.keys:  # consecutive: the writer merges them into one write a run
+                self._flush(key)
         self.seconds += time.perf_counter() - started
 
     def on_validation(self, event: ValidationEvent) -> None:
@@ -257,8 +267,7 @@ class MlflowReporter:
         self.pending[key] += [
             (Metric.VALIDATION_MEAN, event.mean, ts, event.attempt),
             (Metric.VALIDATION_TRAIN_EPISODES, float(event.train_episodes), ts, event.attempt),
-        ]
-        self._flush(key)
+        ]  # (they go with the repetition's next metric write)
         data = {
             "attempt": event.attempt,
             "mean": event.mean,
@@ -361,7 +370,7 @@ class MlflowReporter:
                 if not op.metrics and not op.tags:
                     continue
             out.append(op)
-        for op in merge_metrics(out):  # consecutive metrics (all repetitions') in one write
+        for op in _committed_with_metrics(merge_metrics(out)):  # consecutive metrics (all repetitions') in one write
             self.writer.send(op)
         self.queued.clear()
 
@@ -439,6 +448,21 @@ class MlflowReporter:
             self.queued.append(op)
         else:
             self.writer.send(op)
+
+
+def _committed_with_metrics(ops: list[Op]) -> list[Op]:
+    """ops, where a send ends with metrics and then the set's committed-update tag: the tag
+    written with the set's own points, as the last part of that write (after every other
+    run's points: it still claims only what is written), one request fewer a send."""
+    if len(ops) < 2 or not isinstance(ops[-1], SetTags) or ops[-1].key != SET or not isinstance(ops[-2], METRIC_OPS):
+        return ops
+    mine = [p for p in ops[-2].parts if p.key == SET]
+    if len(mine) > 1:
+        return ops
+    others = [p for p in ops[-2].parts if p.key != SET]
+    tags = {**(mine[0].tags or {} if mine else {}), **ops[-1].tags}
+    last = LogMetrics(SET, list(mine[0].metrics) if mine else [], tags)
+    return ops[:-2] + [LogMetricsMany(others + [last]) if others else last]
 
 
 def _no_rows() -> dict[str, list]:

@@ -10,7 +10,7 @@ import pytest
 from mlflow.exceptions import MlflowException, RestException
 
 from pgservice.engine.config import build_config
-from pgservice.tracking.ops import CreateRun, EndRun, LogMetrics, RunStore, SetTags
+from pgservice.tracking.ops import METRIC_OPS, CreateRun, EndRun, RunStore, SetTags
 from pgservice.tracking.reporter import MlflowReporter
 from pgservice.tracking.retry import RetryingApplier, transient
 from pgservice.tracking.schema import Tag
@@ -105,7 +105,10 @@ def test_restored_reporter_sends_only_steps_past_what_mlflow_holds():
                        ("validation_mean", 480.0, 5, 1)])
     rep.log_metrics("rep0", [("train_return", 1.0, 5, 30)])  # all held: not sent
     rep.commit()
-    metrics = [op for op in writer.sent if isinstance(op, LogMetrics)]
+    parts = [p for op in writer.sent if isinstance(op, METRIC_OPS) for p in op.parts]
+    metrics = [p for p in parts if p.key == "rep0"]
     assert len(metrics) == 1
+    # the commit's committed-update tag goes with the set's part, the write's last
+    assert parts[-1].key == "set" and "pgservice.committed_update" in parts[-1].tags
     kept = [(m[0], m[3]) for m in metrics[0].metrics]
     assert kept == [("train_return", s) for s in range(42, 46)] + [("sigma", 50), ("validation_mean", 1)]
