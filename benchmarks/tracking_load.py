@@ -413,9 +413,37 @@ def _writer_merge():
     return _merge_waiting if params[:2] == ["first", "inbox"] else None
 
 
+_CURRENT = threading.local()  # the StreamResult of the stream this thread plays
+
+
+def _time_requests() -> None:
+    """Record every HTTP request's wall time (request sent to answer read) in the StreamResult
+    of the thread that makes it: the server's write latency as a client sees it, without the
+    client's own work inside an op (a model's export, a histogram's drawing), which on a
+    cluster each trial's writer does on its own node but here all streams share one core."""
+    import requests.adapters
+
+    real = requests.adapters.HTTPAdapter.send
+    if getattr(real, "_pgservice_timed", False):
+        return
+
+    def send(self, request, *args, **kwargs):
+        started = time.perf_counter()
+        try:
+            return real(self, request, *args, **kwargs)
+        finally:
+            result = getattr(_CURRENT, "result", None)
+            if result is not None:
+                result.requests.append(time.perf_counter() - started)
+
+    send._pgservice_timed = True
+    requests.adapters.HTTPAdapter.send = send
+
+
 class StreamResult:
     def __init__(self, name: str) -> None:
         self.name = name
+        self.requests: list[float] = []  # seconds, per HTTP request (_time_requests)
         self.latency: list[tuple[str, float]] = []  # (kind, seconds) per applied op
         self.lag: list[float] = []  # seconds behind schedule at each op's start
         self.errors: list[str] = []
@@ -436,6 +464,7 @@ def play_stream(uri: str, ops: list, paced: bool, retry_seconds: float, result: 
     from pgservice.tracking.retry import RetryingApplier
 
     applier = RetryingApplier(RunStore(uri), retry_seconds=retry_seconds)
+    _CURRENT.result = result
     metric_ops = _metric_ops()
     result.recorded = ops[-1][0] if ops else 0.0
     now = time.perf_counter()
@@ -491,6 +520,7 @@ def replay(server, streams: list[list], *, paced: bool, label: str, keep=None, s
     """Replay the streams concurrently (one thread each) into experiments of their own;
     the server's and PostgreSQL's CPU around it, the client's own CPU, latencies and lags."""
     os.environ.update(server.client_env())
+    _time_requests()
     merge = _writer_merge()
     jobs = []
     for i, ops in enumerate(streams):
@@ -521,6 +551,8 @@ def replay(server, streams: list[list], *, paced: bool, label: str, keep=None, s
         "streams": n, "wall": wall, "server_cpu": cpu, "client_cpu": own, "client_util": own / wall,
         "server_util": cpu["mlflow"] / wall, "postgres_util": cpu["postgres"] / wall,
         "ops": sum(r.ops for r in results), "latency": summary(lat), "lag": summary(lags),
+        "requests": sum(len(r.requests) for r in results),
+        "request_latency": summary([x for r in results for x in r.requests]),
         "behind_at_end_s": median([r.wall - r.recorded for r in results]),
         "by_kind": {k: {"n": len(v), **summary(v)} for k, v in sorted(by_kind.items())},
         "ops_per_s": [round(r.ops / r.wall, 2) if r.wall else 0.0 for r in results],
@@ -755,23 +787,27 @@ def load_test(args) -> dict:
               + ("+dirty" if _dirty() else ""), "recording": rec_info, "levels": []}
     server = Server(scratch / "server", "auth" if args.auth else "plain", workers=1,
                     cpus=str(args.server_core)).start()
-    print(f"{'N':>3} {'p50 ms':>7} {'p95 ms':>7} {'x N=1':>6} {'lag p95':>8} {'behind':>7} {'srv util':>8} "
-          f"{'pg util':>7} {'client':>6} {'ops/s/stream':>12} {'errors':>6}", flush=True)
+    print(f"{'N':>3} {'op p50':>7} {'op p95':>7} {'req p50':>7} {'req p95':>7} {'x N=1':>6} {'lag p95':>8} "
+          f"{'behind':>7} {'srv util':>8} {'pg util':>7} {'client':>6} {'ops/s/stream':>12} {'req/s':>8} "
+          f"{'errors':>6}  (ms; x N=1: the {args.criterion} p95)", flush=True)
     base_p95 = None
     answer = None
     try:
         for n in levels:
             chosen = [streams[i % len(streams)] for i in range(n)]
             r = replay(server, chosen, paced=True, label=f"n{n}", spread=trial_len, retry_seconds=args.retry_seconds)
-            p95 = r["latency"]["p95_ms"]
+            # the criterion: p95 of the HTTP requests' latency (default), or of whole ops
+            p95 = r["request_latency" if args.criterion == "request" else "latency"]["p95_ms"]
             base_p95 = base_p95 or p95
             r["p95_vs_n1"] = round(p95 / base_p95, 2) if base_p95 else None
             r["client_saturated"] = r["client_util"] >= args.saturation
             r.pop("experiments")
             report["levels"].append(r)
-            print(f"{n:>3} {r['latency']['p50_ms']:>7} {p95:>7} {r['p95_vs_n1']:>6} {r['lag']['p95_ms']:>8} "
-                  f"{r['behind_at_end_s']:>7.1f} {r['server_util']:>8.2f} {r['postgres_util']:>7.2f} "
-                  f"{r['client_util']:>6.2f} {median(r['ops_per_s']):>12} {len(r['errors']):>6}", flush=True)
+            print(f"{n:>3} {r['latency']['p50_ms']:>7} {r['latency']['p95_ms']:>7} "
+                  f"{r['request_latency']['p50_ms']:>7} {r['request_latency']['p95_ms']:>7} {r['p95_vs_n1']:>6} "
+                  f"{r['lag']['p95_ms']:>8} {r['behind_at_end_s']:>7.1f} {r['server_util']:>8.2f} "
+                  f"{r['postgres_util']:>7.2f} {r['client_util']:>6.2f} {median(r['ops_per_s']):>12} "
+                  f"{r['requests'] / r['wall'] if r['wall'] else 0:>8.2f} {len(r['errors']):>6}", flush=True)
             if r["errors"]:
                 print(f"    errors: {r['errors'][:2]}", flush=True)
             if r["p95_vs_n1"] is not None and r["p95_vs_n1"] >= 2.0:
@@ -828,6 +864,8 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--client-core", type=int, default=0)
     r.add_argument("--saturation", type=float, default=0.9, help="client CPU / wall that counts as saturated")
     r.add_argument("--retry-seconds", type=float, default=60.0)
+    r.add_argument("--criterion", choices=["request", "op"], default="request",
+                   help="whose p95 must not double: each HTTP request's (default) or each whole op's")
     sp = sub.add_parser("_split")  # internal: split() of recorded files against a running server
     sp.add_argument("--uri", required=True)
     sp.add_argument("--server-pid", type=int, required=True)
