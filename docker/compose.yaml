@@ -75,8 +75,10 @@ services:
       - 0.0.0.0
       - --port
       - "5000"
+      # MLflow's server processes: about one per 5 trial cores of the default sweep (README,
+      # "Sizing the tracking server"), on as many cores
       - --workers
-      - "2"
+      - ${MLFLOW_WORKERS:-2}
       - --allowed-hosts
       - mlflow:5000,localhost:${MLFLOW_PORT:-5000},127.0.0.1:${MLFLOW_PORT:-5000}
     environment:
@@ -85,6 +87,8 @@ services:
       MLFLOW_ADMIN_USERNAME: ${MLFLOW_ADMIN_USERNAME:-admin}
       MLFLOW_ADMIN_PASSWORD: ${MLFLOW_ADMIN_PASSWORD:?set MLFLOW_ADMIN_PASSWORD in docker/.env}
       MLFLOW_FLASK_SERVER_SECRET_KEY: ${MLFLOW_FLASK_SERVER_SECRET_KEY:-}
+      # basic-auth's login cache (auth_cache_ttl_seconds): a PBKDF2 check a user and worker per TTL
+      MLFLOW_AUTH_CACHE_TTL_SECONDS: ${MLFLOW_AUTH_CACHE_TTL_SECONDS:-60}
       # MLflow's job runner (a dozen processes) serves GenAI evaluations; nothing here uses it
       MLFLOW_SERVER_ENABLE_JOB_EXECUTION: "false"
     depends_on:
