@@ -76,7 +76,8 @@ def test_replayed_stream_reproduces_the_recorded_store(tmp_path):
     assert len(files) == 1 and files[0].name.startswith("writer-"), files  # train: one writer for both repetitions
     ops = tl.read_stream(files[0])
     kinds = {tl.kind(op) for _, op in ops}
-    assert {"CreateRun", "SetTags", "LogDict", "LogHistogram", "EndRun"} <= kinds, kinds
+    # (a repetition's status tags go with its end's LogMetrics; the series as a LogCurve)
+    assert {"CreateRun", "LogMetrics", "LogCurve", "LogDict", "LogHistogram", "EndRun"} <= kinds, kinds
     assert any(tl.is_metric(op) for _, op in ops), kinds
     assert sum(1 for _, op in ops if tl.kind(op) == "CreateRun") == 3  # the set and 2 repetitions
     assert got["client_cpu"] > 0
@@ -89,6 +90,7 @@ def test_replayed_stream_reproduces_the_recorded_store(tmp_path):
     server = tl.Server(tmp_path / "server", "plain").start()
     try:
         assert tree_cpu_seconds(server.server.pid) > 0
+        warm_rows = server.metric_rows()  # the server's warm-up requests' own points
         result = tl.replay(server, [ops, ops], paced=True, label="test")
         assert not result["errors"], result["errors"]
         assert result["streams"] == 2 and result["ops"] >= 2 * (len(ops) // 2)
@@ -96,13 +98,14 @@ def test_replayed_stream_reproduces_the_recorded_store(tmp_path):
         assert result["server_cpu"]["mlflow"] > 0, result["server_cpu"]
         assert result["server_cpu"]["postgres"] > 0, result["server_cpu"]
         assert result["latency"]["p95_ms"] > 0 and result["wall"] >= ops[-1][0]
+        assert result["requests"] > 0 and result["request_latency"]["p95_ms"] > 0
         assert len(set(result["experiments"])) == 2
         for i, name in enumerate(result["experiments"]):
             replayed = _content(server.uri, name, tmp_path / f"replayed{i}")
             assert set(replayed) == set(source)
             for run_name, want in source.items():
                 assert replayed[run_name] == want, run_name
-        assert server.metric_rows() == 2 * sum(len(h) for r in source.values() for h in r["metrics"].values())
+        assert server.metric_rows() - warm_rows == 2 * sum(len(h) for r in source.values() for h in r["metrics"].values())
     finally:
         server.stop()
     assert PostgresCpu().seconds() > 0
