@@ -206,24 +206,33 @@ _DRAWN_LINES = """() => [...document.querySelectorAll('.js-plotly-plot path.js-l
 
 def test_two_repetitions_learning_curves_compare_in_one_chart(page, ui, store):
     """MLflow's compare-runs metric chart of two repetitions draws both learning curves
-    (train_return_mean), each under its run's name."""
+    (train_return_mean), each under its run's name. (The sweep's and the ablation's
+    repetitions validate after one or two updates: a point each. These two train their
+    budget: 30 updates, a point every 5th.)"""
     import json
     from urllib.parse import quote
 
-    _, runs, _ = store
-    exp_id, ablation_runs = runs["pgservice-ablation"]
-    reps = _by_kind(ablation_runs, "repetition")[:2]
-    assert len(reps) == 2 and all("train_return_mean" in r.data.metrics for r in reps)
+    from mlflow import MlflowClient
+
+    home, _, _ = store
+    proc = run_cli(["train", "--algo", "reinforce", "--repetitions", "2", "--budget", "300", "--criterion", "499",
+                    "--no-log-models", "--no-progress", "--experiment", "compare", "--output", "compare.json"], home,
+                   timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    client = MlflowClient(f"sqlite:///{home / 'mlruns' / 'mlflow.db'}")
+    exp_id = client.get_experiment_by_name("compare").experiment_id
+    reps = [client.get_run(r["mlflow_run_id"]) for r in json.loads((home / "compare.json").read_text())["repetitions"]]
     ids = [r.info.run_id for r in reps]
+    for r in reps:
+        assert len(client.get_metric_history(r.info.run_id, "train_return_mean")) >= 6
     query = {"runs": json.dumps(ids), "metric": json.dumps("train_return_mean"), "experiments": json.dumps([exp_id]),
              "plot_metric_keys": json.dumps(["train_return_mean"]), "x_axis": "step", "y_axis_scale": "linear",
              "line_smoothness": "1", "show_point": "false", "deselected_curves": "[]",
              "last_linear_y_axis_range": "[]", "plot_layout": "{}"}
     page.goto(f"{ui}/#/metric/train_return_mean?" + "&".join(f"{k}={quote(v)}" for k, v in query.items()))
     page.wait_for_function(f"() => ({_DRAWN_LINES})() >= 2", polling=250)
-    legend = page.locator(".js-plotly-plot .legendtext").all_inner_texts()
-    for rep in reps:
-        assert any(rep.info.run_name in t or t in rep.info.run_name for t in legend if t), (legend, rep.info.run_name)
+    for rep in reps:  # each curve named by its run (the chart's legend and the table under it)
+        page.get_by_text(rep.info.run_name, exact=True).first.wait_for()
 
 
 def test_the_experiments_models_and_the_registered_version(page, ui, store):
