@@ -75,7 +75,7 @@ services:
       - 0.0.0.0
       - --port
       - "5000"
-      # MLflow's server processes: about one per 5 trial cores of the default sweep (README,
+      # MLflow's server processes: about one per 4 trial cores of the default sweep (README,
       # "Sizing the tracking server"), on as many cores
       - --workers
       - ${MLFLOW_WORKERS:-2}
