@@ -43,8 +43,8 @@ class RunStore:
         self.experiments: dict[str, str] = {}
         self.retrying = False  # the op being applied was tried before (CreateRun looks for its token)
         self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
-        self.params: dict[str, dict[str, str]] = {}  # run id -> its params, as created or adopted
-        self.experiment_of: dict[str, str] = {}  # run id -> its experiment id
+        # run id -> (experiment id, params), as created or adopted: what a model logged for it carries
+        self.known: dict[str, tuple[str, dict[str, str]]] = {}
         # Per run id: params, tags and metrics (MLflow entities) that go with the run's next
         # log_batch, and when the first of them was deferred (see defer()).
         self.deferred: dict[str, dict[str, Any]] = {}
@@ -84,15 +84,12 @@ class RunStore:
         items = (held["metrics"] if held else []) + list(metrics or [])
         p = [Param(k, v) for k, v in params.items()]
         t = [RunTag(k, v) for k, v in all_tags.items()]
-        first = True
-        while first or p or t or items:
+        while p or t or items:
             bp, p = p[:PARAM_BATCH], p[PARAM_BATCH:]
             bt, t = t[:TAG_BATCH], t[TAG_BATCH:]
             room = METRIC_BATCH - len(bp) - len(bt)
             bm, items = items[:room], items[room:]
-            if bp or bt or bm:
-                self.client.log_batch(run_id, metrics=bm, params=bp, tags=bt)
-            first = False
+            self.client.log_batch(run_id, metrics=bm, params=bp, tags=bt)
         self.deferred.pop(run_id, None)
 
     def flush(self, run_id: str | None = None, older_than: float | None = None) -> None:
@@ -160,8 +157,7 @@ class CreateRun(Op):
             # the run ends and delete any second run carrying the token.
             store.recheck[self.key] = (exp_id, token)
         store.runs[self.key] = run.info.run_id
-        store.params[run.info.run_id] = dict(self.params)
-        store.experiment_of[run.info.run_id] = exp_id
+        store.known[run.info.run_id] = (exp_id, dict(self.params))
         # The params go with the run's first log_batch (RunStore.defer).
         store.defer(run.info.run_id, params=self.params)
 
@@ -188,8 +184,7 @@ class AdoptRun(NameRun):
         super().apply(store)
         client = store.client
         run = client.get_run(self.run_id)
-        store.params[self.run_id] = dict(run.data.params)
-        store.experiment_of[self.run_id] = run.info.experiment_id
+        store.known[self.run_id] = (run.info.experiment_id, dict(run.data.params))
         store.adopted_tags[self.key] = {k: v for k, v in run.data.tags.items() if k.startswith(Tag.ADOPTED_PREFIXES)}
         store.curves.adopt(self.run_id, run.data.tags.get(Tag.CURVE))
         # The latest step of every metric: a restored trial does not send those steps again.
@@ -405,8 +400,8 @@ class LogModel(Op):
         from pgservice.tracking.artifacts import log_torch_model
 
         run_id = store.runs[self.key]
-        known = (store.experiment_of[run_id], store.params[run_id]) if run_id in store.params else None
-        uri, metrics = log_torch_model(store.uri, run_id, self.name, self.tensors, self.softmax, self.metrics, known)
+        uri, metrics = log_torch_model(store.uri, run_id, self.name, self.tensors, self.softmax, self.metrics,
+                                       store.known.get(run_id))
         # The URI tag and the model's metrics go with the run's next write (its end at the latest).
         store.defer(run_id, tags={Tag.model_uri(self.name): uri}, metrics=metrics)
 
