@@ -30,8 +30,8 @@ class UpdateEvent:
     actor_loss: list[float]
     critic_loss: list[float] | None
     steps: int
-    lengths: list[list[int]] = field(default_factory=list)  # per row: the update's episode lengths
-    played_sigma: list[float] = field(default_factory=list)  # per row: the sigma its episodes were played with
+    lengths: list[list[int]]  # per row: the update's episode lengths
+    played_sigma: list[float]  # per row: the sigma its episodes were played with
 
 
 @dataclass

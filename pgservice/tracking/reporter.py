@@ -213,9 +213,9 @@ class MlflowReporter:
             rets = event.returns[j]
             rows = self.curve[key]
             rows["returns"] += rets
-            rows["lengths"] += event.lengths[j] if event.lengths else [0] * len(rets)
+            rows["lengths"] += event.lengths[j]
             rows["updates"] += [event.update] * len(rets)
-            rows["sigmas"] += [event.played_sigma[j] if event.played_sigma else float("nan")] * len(rets)
+            rows["sigmas"] += [event.played_sigma[j]] * len(rets)
             since = self.since[key]
             since[0] += float(sum(rets))
             since[1] += len(rets)
