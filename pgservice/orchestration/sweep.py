@@ -159,6 +159,7 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     from ray import tune
 
     from pgservice.orchestration.mark_scheduler import SchedulerState
+    from pgservice.orchestration.searcher_catch_up import SearcherCatchUp
 
     trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
     path = str(spec.directory)
@@ -181,14 +182,14 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     # The scheduler judges `progress`; the searcher (and the final table) the objective. Tune
     # takes one metric in its config only when neither has its own.
     metric = {"metric": "objective", "mode": "max"} if scheduler is None else {}
+    searcher = search_algorithm(spec.search, spec.seed, max_concurrent, metric=None if scheduler is None else "objective")
     return tune.Tuner(
         trainable,
         param_space=param_space,
         tune_config=tune.TuneConfig(
             **metric,
             num_samples=spec.num_samples,
-            search_alg=search_algorithm(spec.search, spec.seed, max_concurrent,
-                                        metric=None if scheduler is None else "objective"),
+            search_alg=searcher,
             scheduler=scheduler,
             reuse_actors=True,
         ),
@@ -198,7 +199,8 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
             storage_filesystem=storage_filesystem(),  # files replaced whole (a killed driver leaves none cut)
             failure_config=tune.FailureConfig(max_failures=spec.max_failures),
             checkpoint_config=tune.CheckpointConfig(num_to_keep=2),
-            callbacks=_loggers([live.callback(), *([] if scheduler is None else [SchedulerState()])]),
+            callbacks=_loggers([live.callback(), SearcherCatchUp(searcher),
+                                *([] if scheduler is None else [SchedulerState()])]),
             verbose=0,
         ),
     )
