@@ -99,6 +99,28 @@ def check_resumed(spec, name: str | None, **given: float | int | None) -> None:
                               f"{FLAGS.get(key, '--scheduler')} {held}; leave it out to resume the sweep")
 
 
+def may_stop_between(spec, before: int, now: int) -> bool:
+    """Can the sweep's scheduler stop a trial at a mark report of `now` episodes, the previous
+    mark having been at `before`? Such a report is committed before Tune sees it
+    (orchestration/trial.py): the driver may be killed right after its decision, and the
+    trial it stopped is not trained again on --resume, so what the trial trained up to the
+    decision must already be in MLflow.
+
+    ASHA judges a trial once a rung, at its first result at or past the rung's milestone
+    (grace * rf^k, as Tune's ASHA lays them out); the median rule at every result from the
+    grace period on; HyperBand at its milestones, multiples of the grace period, where the
+    trial checkpoints (and commits) anyway.
+    """
+    name = getattr(spec, "scheduler", "none")
+    if name == "asha":
+        grace, rf = spec.grace_episodes, spec.reduction_factor
+        rungs = int(math.log(spec.max_budget / grace) / math.log(rf) + 1)
+        return any(before < grace * rf**k <= now for k in range(rungs))
+    if name == "median":
+        return now >= spec.grace_episodes
+    return False
+
+
 def make_scheduler(spec):
     """The Tune scheduler of a sweep (SweepSpec), a MarkScheduler, or None for --scheduler none."""
     from ray.tune.schedulers import ASHAScheduler, HyperBandScheduler, MedianStoppingRule

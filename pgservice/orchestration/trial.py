@@ -32,7 +32,7 @@ from pgservice.orchestration.checkpoints import CHECKPOINT_FILE, checkpoint_dire
 from pgservice.orchestration.fault_injection import FaultInjector
 from pgservice.orchestration.progress import episodes_trained, progress, standing_rows
 from pgservice.orchestration.results import objective_of
-from pgservice.orchestration.schedulers import AT_MARK, GRACE_UNITS, PROGRESS
+from pgservice.orchestration.schedulers import AT_MARK, GRACE_UNITS, PROGRESS, may_stop_between
 from pgservice.orchestration.spec import SweepSpec
 from pgservice.strict_json import plain
 from pgservice.tracking.reporter import SET, MlflowReporter, now_ms
@@ -207,8 +207,9 @@ class TrialAttempt:
         (and, for HyperBand, which pauses trials at multiples of the grace period, there)."""
         faults = FaultInjector(self.sweep.fault, first_attempt=self.state is None)
         every, grace = self.sweep.report_episodes, self._pause_period()
-        mark = (episodes_trained(self.trainer) // every + 1) * every
-        pause_mark = (episodes_trained(self.trainer) // grace + 1) * grace if grace else None
+        reported = episodes_trained(self.trainer)  # at the last mark report
+        mark = (reported // every + 1) * every
+        pause_mark = (reported // grace + 1) * grace if grace else None
         last = time.monotonic()
         while self.trainer.step():
             faults.after_step(self.trainer, self.writer)
@@ -218,9 +219,10 @@ class TrialAttempt:
             if pause_mark is not None and trained >= pause_mark:
                 due, pause_mark = True, (trained // grace + 1) * grace
             if at_mark or due:
-                self.report(final=False, at_mark=at_mark, checkpoint=due, faults=faults)
+                durable = at_mark and may_stop_between(self.sweep, reported, trained)
+                self.report(final=False, at_mark=at_mark, checkpoint=due, faults=faults, durable=durable)
             if at_mark:
-                mark = (trained // every + 1) * every
+                mark, reported = (trained // every + 1) * every, trained
             if due:
                 last = time.monotonic()
         self.report(final=True)
@@ -246,9 +248,11 @@ class TrialAttempt:
             self.logged_outage = outage
             self.tracker.log_metrics(SET, [(Metric.TRACKING_OUTAGE_SECONDS, outage, stamp, self.trainer.updates)])
 
-    def report(self, final: bool, at_mark: bool = True, checkpoint: bool = True, faults=None) -> None:
+    def report(self, final: bool, at_mark: bool = True, checkpoint: bool = True, faults=None,
+               durable: bool = False) -> None:
         """Report the intermediate (or final) result to Tune; with a checkpoint, first commit
-        MLflow's writes, then report with a checkpoint of the same moment."""
+        MLflow's writes, then report with a checkpoint of the same moment. durable (a report
+        the scheduler may stop the trial at): committed first, without a checkpoint."""
         from ray import tune
 
         trainer, tracker = self.trainer, self.tracker
@@ -287,9 +291,19 @@ class TrialAttempt:
         if at_mark or final:
             tracker.log_metrics(SET, [(Metric.PROGRESS, value, stamp, trained)])
         if not (checkpoint or final):
-            # Written while the trainer goes on: a checkpoint's (and the trial's final) commit
-            # then waits only for what came since, and a stopped trial has little left to write.
-            tracker.send()
+            if durable:
+                # The scheduler may stop the trial here; a driver killed right after its
+                # decision does not give the trial back: MLflow holds the trial up to this mark first.
+                tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
+                self.objective_update = trainer.updates
+                with self._timed("commit_seconds"):
+                    self.runs.update(tracker.commit())
+                self.runs_asked = None
+                metrics["mlflow_run_id"], metrics["repetitions_json"] = self.runs[SET], self._standing(self.runs)
+            else:
+                # Written while the trainer goes on: a checkpoint's (and the trial's final) commit
+                # then waits only for what came since, and a stopped trial has little left to write.
+                tracker.send()
             with self._timed("tune_report_seconds"):
                 tune.report(metrics)
             return

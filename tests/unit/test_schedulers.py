@@ -156,3 +156,45 @@ def test_the_objective_orders_validated_sets_first_then_unvalidated_ones_by_prog
     worse_env = objective_of([failed], progress=-1800.0)[0]  # Pendulum's returns stay far above -1e5
     assert one_of_two > learning > random_policy > worse_env > no_progress
     assert objective_of([failed]) == (no_progress, 0, pytest.approx(float("nan"), nan_ok=True))
+
+
+@pytest.mark.parametrize("budget,grace,rf", [(600, 60, 2.0), (10_000, 3000, 3.0), (1000, 70, 3.5), (500, 490, 2.0)])
+def test_a_trial_commits_at_exactly_the_marks_where_asha_can_stop_it(budget, grace, rf):
+    """may_stop_between against Tune's own ASHA: a trial that falls below the leader from some
+    mark on is stopped by ASHA at the first mark from there that may_stop_between names."""
+    from types import SimpleNamespace
+
+    from ray.tune.experiment import Trial
+    from ray.tune.schedulers import ASHAScheduler
+
+    from pgservice.orchestration.schedulers import may_stop_between
+
+    spec = SimpleNamespace(scheduler="asha", grace_episodes=grace, reduction_factor=rf, max_budget=budget)
+    every = 10
+    marks = list(range(every, budget, every))
+    named = [n for n in marks if may_stop_between(spec, n - every, n)]
+    assert named and named[0] == grace
+    for low_from in marks[:: max(1, len(marks) // 40)]:
+        asha = ASHAScheduler(time_attr="t", metric="p", mode="max", max_t=budget, grace_period=grace,
+                             reduction_factor=rf, brackets=1)
+        leader, probe = (Trial("__fake", trial_id=name, stub=True) for name in ("leader", "probe"))
+        asha.on_trial_add(None, leader)
+        asha.on_trial_add(None, probe)
+        stopped_at = None
+        for n in marks:
+            asha.on_trial_result(None, leader, {"t": n, "p": 1.0})
+            if asha.on_trial_result(None, probe, {"t": n, "p": 2.0 if n < low_from else 0.5}) == "STOP":
+                stopped_at = n
+                break
+        assert stopped_at == next((m for m in named if m >= low_from), None), (low_from, named)
+
+
+def test_the_median_rule_may_stop_at_every_mark_from_grace_on_and_none_never():
+    from types import SimpleNamespace
+
+    from pgservice.orchestration.schedulers import may_stop_between
+
+    median = SimpleNamespace(scheduler="median", grace_episodes=300)
+    assert [n for n in range(100, 700, 100) if may_stop_between(median, n - 100, n)] == [300, 400, 500, 600]
+    for name in ("none", "hyperband"):  # hyperband decides at its pause marks, which commit anyway
+        assert not may_stop_between(SimpleNamespace(scheduler=name, grace_episodes=300), 200, 300)
