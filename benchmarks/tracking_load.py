@@ -515,11 +515,25 @@ def parent_run(uri: str, experiment: str) -> str:
     return run.info.run_id
 
 
+def _writer_env() -> None:
+    """The MLflow client settings the replayed pgservice's writer process makes
+    (`os.environ.setdefault(...)` in its tracking/writer.py), made here too: e.g. a writer that
+    suppresses MLflow's run-URL print makes no get_run a run end, and its replay must not."""
+    import inspect
+    import re
+
+    from pgservice.tracking import writer
+
+    for name, value in re.findall(r'os\.environ\.setdefault\("([A-Z_]+)", "([^"]*)"\)', inspect.getsource(writer)):
+        os.environ.setdefault(name, value)
+
+
 def replay(server, streams: list[list], *, paced: bool, label: str, keep=None, spread: float = 0.0,
            retry_seconds: float = 60.0) -> dict:
     """Replay the streams concurrently (one thread each) into experiments of their own;
     the server's and PostgreSQL's CPU around it, the client's own CPU, latencies and lags."""
     os.environ.update(server.client_env())
+    _writer_env()
     _time_requests()
     merge = _writer_merge()
     jobs = []

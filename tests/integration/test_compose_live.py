@@ -325,15 +325,17 @@ def test_ablation_and_report_reach_the_host_and_the_server(stack):
     assert json.loads((stack.reports / "sweep1-report" / "sweep.json").read_text())
 
 
-def running_trial_nodes(stack, experiment: str) -> dict[str, str]:
-    """trial id -> node id of the trial runs RUNNING now."""
+def running_trial_nodes(stack, experiment: str, committed: bool = False) -> dict[str, str]:
+    """trial id -> node id of the trial runs RUNNING now (with committed: that have committed
+    a checkpoint's writes, i.e. a retry has a checkpoint to start from)."""
     c = client(stack)
     exp = c.get_experiment_by_name(experiment)
     if exp is None:
         return {}
     return {r.data.tags.get("trial_id"): r.data.tags["pgservice.node_id"]
             for r in c.search_runs([exp.experiment_id], "tags.`pgservice.kind` = 'trial'", max_results=100)
-            if r.info.status == "RUNNING" and "pgservice.node_id" in r.data.tags}
+            if r.info.status == "RUNNING" and "pgservice.node_id" in r.data.tags
+            and (not committed or int(r.data.tags.get("pgservice.committed_update", "0")) > 0)}
 
 
 @pytest.mark.timeout(1200)
@@ -341,26 +343,26 @@ def test_a_killed_worker_s_trial_is_retried_on_another_node(stack):
     nodes = stack.ray_nodes()
     workers = {n: c for n, c in nodes.items() if c in stack.containers("ray-worker")}
     assert len(workers) == 2
-    cmd = [*stack.args(), "run", "--rm", "-T", "pgservice", "tune", *SWEEP, "--budget", "1500", "--num-samples",
-           "3", "--checkpoint-seconds", "5", "--max-failures", "2", "--name", "sweep2", "--experiment",
-           "compose-kill", "--output", "reports/sweep2.json"]
+    # Trials long enough on a fast machine too (three repetitions each), killed once one on a
+    # worker has committed a checkpoint, whenever that is.
+    cmd = [*stack.args(), "run", "--rm", "-T", "pgservice", "tune", *SWEEP, "--repetitions", "3", "--budget", "1500",
+           "--num-samples", "3", "--checkpoint-seconds", "5", "--max-failures", "2", "--name", "sweep2",
+           "--experiment", "compose-kill", "--output", "reports/sweep2.json"]
     start = time.monotonic()
     driver = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         killed, victims = None, {}
         deadline = time.monotonic() + 420
         while time.monotonic() < deadline and driver.poll() is None:
-            on_workers = {t: n for t, n in running_trial_nodes(stack, "compose-kill").items() if n in workers}
+            on_workers = {t: n for t, n in running_trial_nodes(stack, "compose-kill", committed=True).items()
+                          if n in workers}
             if on_workers:
-                time.sleep(12)  # past a checkpoint or two (--checkpoint-seconds 5)
-                on_workers = {t: n for t, n in running_trial_nodes(stack, "compose-kill").items() if n in workers}
-                if on_workers:
-                    killed = next(iter(on_workers.values()))
-                    victims = {t for t, n in on_workers.items() if n == killed}
-                    sh(["docker", "kill", workers[killed]], 60)
-                    log(f"docker kill {workers[killed][:12]} (node {killed[:8]}) holding trials {victims}")
-                    break
-            time.sleep(2)
+                killed = next(iter(on_workers.values()))
+                victims = {t for t, n in running_trial_nodes(stack, "compose-kill").items() if n == killed}
+                sh(["docker", "kill", workers[killed]], 60)
+                log(f"docker kill {workers[killed][:12]} (node {killed[:8]}) holding trials {victims}")
+                break
+            time.sleep(0.5)
         assert killed, "no trial was seen running on a worker"
         output, _ = driver.communicate(timeout=900)
     finally:
