@@ -516,15 +516,19 @@ def parent_run(uri: str, experiment: str) -> str:
 
 
 def _writer_env() -> None:
-    """The MLflow client settings the replayed pgservice's writer process makes
-    (`os.environ.setdefault(...)` in its tracking/writer.py), made here too: e.g. a writer that
-    suppresses MLflow's run-URL print makes no get_run a run end, and its replay must not."""
+    """The MLflow client settings the replayed pgservice's writer process makes, made here
+    too: e.g. a writer that suppresses MLflow's run-URL print makes no get_run a run end, and
+    its replay must not. Its `writer.CLIENT_ENV`; a tree from before that constant (a base
+    compared against): the `os.environ.setdefault(...)` calls in its writer's source."""
     import inspect
     import re
 
     from pgservice.tracking import writer
 
-    for name, value in re.findall(r'os\.environ\.setdefault\("([A-Z_]+)", "([^"]*)"\)', inspect.getsource(writer)):
+    settings = getattr(writer, "CLIENT_ENV", None)
+    if settings is None:
+        settings = dict(re.findall(r'os\.environ\.setdefault\("([A-Z_]+)", "([^"]*)"\)', inspect.getsource(writer)))
+    for name, value in settings.items():
         os.environ.setdefault(name, value)
 
 

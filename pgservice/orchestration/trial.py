@@ -294,12 +294,7 @@ class TrialAttempt:
             if durable:
                 # The scheduler may stop the trial here; a driver killed right after its
                 # decision does not give the trial back: MLflow holds the trial up to this mark first.
-                tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
-                self.objective_update = trainer.updates
-                with self._timed("commit_seconds"):
-                    self.runs.update(tracker.commit())
-                self.runs_asked = None
-                metrics["mlflow_run_id"], metrics["repetitions_json"] = self.runs[SET], self._standing(self.runs)
+                self._commit(metrics, score, stamp)
             else:
                 # Written while the trainer goes on: a checkpoint's (and the trial's final) commit
                 # then waits only for what came since, and a stopped trial has little left to write.
@@ -307,16 +302,11 @@ class TrialAttempt:
             with self._timed("tune_report_seconds"):
                 tune.report(metrics)
             return
-        tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, trainer.updates)])
-        self.objective_update = trainer.updates
         self._log_outage(stamp)
-        with self._timed("commit_seconds"):
-            self.runs.update(tracker.commit())  # MLflow now holds what this checkpoint holds
+        self._commit(metrics, score, stamp)  # MLflow now holds what this checkpoint holds
         if faults is not None:
             faults.after_commit(trainer, tracker.committed_chunks)
-        self.runs_asked = None
         runs = self.runs
-        metrics["mlflow_run_id"], metrics["repetitions_json"] = runs[SET], self._standing(runs)
         self.finished = final
         if final and self.outage() > self.logged_outage:
             self._log_outage(stamp)  # the final commit itself waited
@@ -327,6 +317,16 @@ class TrialAttempt:
         metrics.update(self.waits)
         with self._timed("checkpoint_seconds"), checkpoint_directory(state) as d:
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
+
+    def _commit(self, metrics: dict[str, Any], score: float, stamp: int) -> None:
+        """Log the objective as it stands, wait until MLflow holds everything logged, and put
+        the (now known) run ids into the result for Tune."""
+        self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, stamp, self.trainer.updates)])
+        self.objective_update = self.trainer.updates
+        with self._timed("commit_seconds"):
+            self.runs.update(self.tracker.commit())
+        self.runs_asked = None
+        metrics["mlflow_run_id"], metrics["repetitions_json"] = self.runs[SET], self._standing(self.runs)
 
     @contextmanager
     def _timed(self, key: str) -> Iterator[None]:

@@ -181,6 +181,17 @@ class TrackingWriter:
                     raise TrackingError(f"tracking writer did not answer within {timeout:.0f} s") from None
 
 
+# The writer process's MLflow client settings (unless the environment sets them):
+CLIENT_ENV = {
+    "GIT_PYTHON_REFRESH": "quiet",
+    # pgservice retries (tracking/retry.py, with its own window); MLflow's client would
+    # otherwise retry each HTTP call for ~4 minutes by itself, and wait 120 s on a server that hangs.
+    "MLFLOW_HTTP_REQUEST_MAX_RETRIES": "0",
+    "MLFLOW_HTTP_REQUEST_TIMEOUT": "30",
+    # Ending a run would otherwise first read it back (one request a run) to print its URL.
+    "MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT": "true",
+}
+
 # A directory: each writer process writes its cProfile stats there when it ends
 # (benchmarks/profile_e2e.py writer); unset, nothing is profiled.
 PROFILE_ENV = "PGSERVICE_WRITER_PROFILE"
@@ -278,13 +289,8 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
     import logging
 
     logging.getLogger("mlflow").setLevel(logging.WARNING)
-    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
-    # pgservice retries (tracking/retry.py, with its own window); MLflow's client would
-    # otherwise retry each HTTP call for ~4 minutes by itself, and wait 120 s on a server that hangs.
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_MAX_RETRIES", "0")
-    os.environ.setdefault("MLFLOW_HTTP_REQUEST_TIMEOUT", "30")
-    # Ending a run would otherwise first read it back (one request a run) to print its URL.
-    os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
+    for name, value in CLIENT_ENV.items():
+        os.environ.setdefault(name, value)
     applier = RetryingApplier(RunStore(tracking_uri), retry_seconds, parent_pid)
     store = applier.store
     record = _Recorder(os.environ[RECORD_ENV]) if os.environ.get(RECORD_ENV) else None

@@ -19,20 +19,20 @@ def _experiment():
     return Experiment("catch-up", run=_noop, config={"sigma": tune.choice([0.1, 0.2, 0.3])}, num_samples=3)
 
 
-def _random(tmp_path):
+def _random():
     gen = search_algorithm("random", seed=1, max_concurrent=1)
     gen.add_configurations([_experiment()])
     return gen
 
 
 def test_a_random_search_restored_with_an_ended_trial_still_live_goes_on(tmp_path):
-    gen = _random(tmp_path)
+    gen = _random()
     first = gen.next_trial()
     assert first is not None and gen.next_trial() is None  # one at a time
     gen.save_to_dir(str(tmp_path), session_str="s")  # the searcher's file, taken while `first` ran
     # ... then `first` ends and the experiment state records it; the driver is killed with
     # the searcher's file from before. Restored:
-    restored = _random(tmp_path)
+    restored = _random()
     restored.restore_from_dir(str(tmp_path))
     first.set_status("TERMINATED")
     assert restored.next_trial() is None  # what hung `tune --resume`: waits for `first` forever
@@ -48,7 +48,7 @@ def test_a_random_search_restored_with_an_ended_trial_still_live_goes_on(tmp_pat
 
 
 def test_an_agreeing_snapshot_is_left_as_it_is(tmp_path):
-    gen = _random(tmp_path)
+    gen = _random()
     first = gen.next_trial()
     first.set_status("TERMINATED")
     gen.on_trial_complete(first.trial_id)
@@ -86,7 +86,7 @@ def test_optuna_is_told_the_ended_trial_with_its_result(tmp_path):
 
 
 def test_the_tuner_pickle_keeps_the_callback_on_the_searcher_tune_runs(tmp_path):
-    gen = _random(tmp_path)
+    gen = _random()
     catch_up = SearcherCatchUp(gen)
     catch_up.on_step_begin(iteration=0, trials=[])
     # Tune pickles the search algorithm (tune_config) and the callbacks (run_config) together.
