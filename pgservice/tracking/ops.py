@@ -104,11 +104,22 @@ class RunStore:
 
     def log_metrics(self, parts: list[tuple[str, list[MetricPoint], dict[str, str] | None]]) -> None:
         """Metric points (and tags) into runs ((run id, points, tags), in order), by MLflow's
-        log_batch: one request a run (and 1000 entities), with what is deferred for the run."""
+        log_batch: one request a run (and 1000 entities), with what is deferred for the run.
+
+        The parts of one run are joined first, in their order (a later tag's value wins, as
+        it would have one request later): a merged write holds a trial run's `progress` point
+        of every report since the last write, each a part of its own, and the server pays
+        ~10 ms of CPU a request however few points it carries. Runs are written in the order
+        they first appear; nothing orders one run's rows against another's."""
         from mlflow.entities import Metric
 
+        joined: dict[str, tuple[list, dict[str, str]]] = {}
         for run_id, points, tags in parts:
-            self.write(run_id, metrics=[Metric(k, v, ts, step) for k, v, ts, step in points], tags=tags)
+            metrics, all_tags = joined.setdefault(run_id, ([], {}))
+            metrics.extend(Metric(k, v, ts, step) for k, v, ts, step in points)
+            all_tags.update(tags or {})
+        for run_id, (metrics, all_tags) in joined.items():
+            self.write(run_id, metrics=metrics, tags=all_tags or None)
 
     def experiment_id(self, name: str) -> str:
         if name not in self.experiments:

@@ -65,6 +65,29 @@ def test_a_write_larger_than_one_batch_is_split_within_mlflows_limits(uri):
     assert len(store.client.get_metric_history(run.info.run_id, "m")) == 2500
 
 
+def test_a_merged_write_sends_one_request_a_run_however_many_parts_it_holds(uri):
+    """A merged write holds a trial run's `progress` point of each report since the last one,
+    each a part of its own, between other runs' parts: one log_batch a run, every point kept
+    in its order, a later part's tag value the one that stays."""
+    from pgservice.tracking.ops import LogMetricsMany
+
+    store = RunStore(uri)
+    for key in ("set", "rep0", "rep1"):
+        CreateRun(key, "e", None, key, {}, {}).apply(store)
+    calls = _count_batches(store)
+    parts = [LogMetrics("set", [("progress", float(i), 5, i)], {"mark": str(i)}) for i in range(17)]
+    parts.insert(5, LogMetrics("rep0", [("sigma", 0.5, 5, 0), ("sigma", 0.4, 5, 1)]))
+    parts.insert(9, LogMetrics("rep1", [("sigma", 0.3, 5, 0)], {"status": "solved"}))
+    parts.append(LogMetrics("rep0", [("sigma", 0.2, 5, 2)]))
+    LogMetricsMany(parts).apply(store)
+    assert sorted(calls) == sorted([(17, 0, 1), (3, 0, 0), (1, 0, 1)]), calls
+    history = store.client.get_metric_history(store.runs["set"], "progress")
+    assert [(m.step, m.value) for m in history] == [(i, float(i)) for i in range(17)]
+    assert [m.value for m in store.client.get_metric_history(store.runs["rep0"], "sigma")] == [0.5, 0.4, 0.2]
+    assert store.client.get_run(store.runs["set"]).data.tags["mark"] == "16"
+    assert store.client.get_run(store.runs["rep1"]).data.tags["status"] == "solved"
+
+
 def test_a_barrier_answers_once_the_deferred_writes_are_in_mlflow(uri):
     from mlflow import MlflowClient
 
