@@ -114,7 +114,8 @@ class Server:
     """A fresh PostgreSQL database and an `mlflow server` on it (mode plain, auth, auth-nocache);
     the CPU seconds its process tree and PostgreSQL have used."""
 
-    def __init__(self, scratch: Path, mode: str = "plain", workers: int = 2, cpus: str | None = None) -> None:
+    def __init__(self, scratch: Path, mode: str = "plain", workers: int = 2, cpus: str | None = None,
+                 artifacts: str = "proxied") -> None:
         self.scratch, self.mode = scratch, mode
         scratch.mkdir(parents=True, exist_ok=True)
         self.db = PostgresDatabase("pgservice_load")
@@ -123,8 +124,10 @@ class Server:
         if mode != "plain":
             env = basic_auth_env(scratch / "auth", self.db.uri, ADMIN[1], admin_username=ADMIN[0],
                                  cache_ttl_seconds=0 if mode == "auth-nocache" else 600)
+        self.artifacts_mode = artifacts
         self.server = MlflowServer(self.db.uri, self.artifacts, scratch / "server.log", workers=workers,
-                                   app_name=None if mode == "plain" else "basic-auth", env=env, cpus=cpus)
+                                   app_name=None if mode == "plain" else "basic-auth", env=env, cpus=cpus,
+                                   serve_artifacts=artifacts == "proxied")
         self.pg = None
         self.probe_ms = None
 
@@ -171,8 +174,9 @@ class Server:
             s.get(f"{api}/runs/get", params={"run_id": run}, auth=auth, timeout=30).raise_for_status()
             s.post(f"{api}/runs/search", json={"experiment_ids": [exp], "max_results": 1}, auth=auth,
                    timeout=30).raise_for_status()
-            s.put(f"{self.uri}/api/2.0/mlflow-artifacts/artifacts/{exp}/{run}/artifacts/warm.txt", data=b"warm",
-                  auth=auth, timeout=30).raise_for_status()
+            if self.artifacts_mode == "proxied":
+                s.put(f"{self.uri}/api/2.0/mlflow-artifacts/artifacts/{exp}/{run}/artifacts/warm.txt", data=b"warm",
+                      auth=auth, timeout=30).raise_for_status()
             s.post(f"{api}/runs/update", json={"run_id": run, "status": "FINISHED"}, auth=auth,
                    timeout=30).raise_for_status()
 
@@ -434,16 +438,33 @@ def _time_requests() -> None:
         finally:
             result = getattr(_CURRENT, "result", None)
             if result is not None:
-                result.requests.append(time.perf_counter() - started)
+                took = time.perf_counter() - started
+                result.requests.append(took)
+                n, total = result.endpoints.get(key := endpoint(request.method, request.path_url), (0, 0.0))
+                result.endpoints[key] = (n + 1, total + took)
 
     send._pgservice_timed = True
     requests.adapters.HTTPAdapter.send = send
+
+
+def endpoint(method: str, path: str) -> str:
+    """A request's endpoint without its ids: `POST runs/log-batch`, `GET logged-models/{id}`,
+    an artifact upload by its file's name (`PUT artifacts/MLmodel`, chunks' ranges dropped)."""
+    import re
+
+    path = path.split("?")[0]
+    if "/mlflow-artifacts/" in path:
+        name = re.sub(r"_\d{9}-\d{9}", "", path.rsplit("/", 1)[-1])
+        return f"{method} artifacts/{name}"
+    path = re.sub(r"^/(ajax-)?api/2\.0/mlflow/", "", path)
+    return f"{method} {re.sub(r'm-[0-9a-f]{32}', '{id}', path)}"
 
 
 class StreamResult:
     def __init__(self, name: str) -> None:
         self.name = name
         self.requests: list[float] = []  # seconds, per HTTP request (_time_requests)
+        self.endpoints: dict[str, tuple[int, float]] = {}  # endpoint() -> (requests, seconds)
         self.latency: list[tuple[str, float]] = []  # (kind, seconds) per applied op
         self.lag: list[float] = []  # seconds behind schedule at each op's start
         self.errors: list[str] = []
@@ -570,6 +591,7 @@ def replay(server, streams: list[list], *, paced: bool, label: str, keep=None, s
         "server_util": cpu["mlflow"] / wall, "postgres_util": cpu["postgres"] / wall,
         "ops": sum(r.ops for r in results), "latency": summary(lat), "lag": summary(lags),
         "requests": sum(len(r.requests) for r in results),
+        "by_endpoint": _by_endpoint(results),
         "request_latency": summary([x for r in results for x in r.requests]),
         "behind_at_end_s": median([r.wall - r.recorded for r in results]),
         "by_kind": {k: {"n": len(v), **summary(v)} for k, v in sorted(by_kind.items())},
@@ -577,6 +599,18 @@ def replay(server, streams: list[list], *, paced: bool, label: str, keep=None, s
         "errors": [e for r in results for e in r.errors][:5],
         "experiments": [e for _, e, _ in jobs],
     }
+
+
+def _by_endpoint(results: list[StreamResult]) -> dict[str, dict]:
+    """Requests and their mean latency per endpoint, over the streams, most requests first."""
+    merged: dict[str, list] = {}
+    for r in results:
+        for key, (n, total) in r.endpoints.items():
+            acc = merged.setdefault(key, [0, 0.0])
+            acc[0] += n
+            acc[1] += total
+    return {k: {"n": n, "mean_ms": round(total / n * 1000, 1)}
+            for k, (n, total) in sorted(merged.items(), key=lambda kv: -kv[1][0])}
 
 
 def pct(xs: list[float], q: float) -> float | None:
@@ -798,13 +832,14 @@ def load_test(args) -> dict:
           f"as recorded; mix {mix}", flush=True)
     os.sched_setaffinity(0, {args.client_core})
     report = {"benchmark": "tracking_load replay", "mode": "auth" if args.auth else "plain",
+              "artifacts": args.artifacts,
               "server": f"mlflow server --workers 1, taskset -c {args.server_core}, PostgreSQL backend",
               "client_core": args.client_core, "machine": platform.node(), "cpus": os.cpu_count(),
               "date": time.strftime("%Y-%m-%d %H:%M"), "pgservice": subprocess.run(
                   ["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True, text=True).stdout.strip()
               + ("+dirty" if _dirty() else ""), "recording": rec_info, "levels": []}
     server = Server(scratch / "server", "auth" if args.auth else "plain", workers=1,
-                    cpus=str(args.server_core)).start()
+                    cpus=str(args.server_core), artifacts=args.artifacts).start()
     print(f"{'N':>3} {'op p50':>7} {'op p95':>7} {'req p50':>7} {'req p95':>7} {'x N=1':>6} {'lag p95':>8} "
           f"{'behind':>7} {'srv util':>8} {'pg util':>7} {'client':>6} {'ops/s/stream':>12} {'req/s':>8} "
           f"{'errors':>6}  (ms; x N=1: the {args.criterion} p95)", flush=True)
@@ -842,6 +877,10 @@ def load_test(args) -> dict:
         answer = {"p95_doubled_at": None, "sustained_at_least": levels[-1], "note": "p95 never doubled"}
     report["answer"] = answer
     print(f"answer: {answer}", flush=True)
+    if report["levels"]:
+        first = report["levels"][0]
+        print(f"  N=1 requests by endpoint ({first['requests']} in {first['wall']:.0f} s): "
+              + ", ".join(f"{k} {v['n']} ({v['mean_ms']} ms)" for k, v in first["by_endpoint"].items()), flush=True)
     for lv in report["levels"]:
         print(f"  N={lv['streams']}: by kind p95 ms "
               f"{ {k: v['p95_ms'] for k, v in lv['by_kind'].items()} }; ops/s per stream {lv['ops_per_s'][:8]}",
@@ -878,6 +917,9 @@ def main(argv: list[str] | None = None) -> None:
     r.add_argument("--streams", default="1,2,4,8,16,24,32,48")
     r.add_argument("--auth", action="store_true", help="the basic-auth app, its credential cache on")
     r.add_argument("--seconds", type=float, default=None, help="replay only this much of each stream")
+    r.add_argument("--artifacts", choices=["proxied", "direct"], default="proxied",
+                   help="direct: the server --no-serve-artifacts, the replay writing artifacts to their root itself "
+                        "(shared storage every node mounts), not through the server")
     r.add_argument("--server-core", type=int, default=1)
     r.add_argument("--client-core", type=int, default=0)
     r.add_argument("--saturation", type=float, default=0.9, help="client CPU / wall that counts as saturated")

@@ -22,17 +22,23 @@ def free_port() -> int:
 
 
 class MlflowServer:
-    """`mlflow server` with a given backend store and a proxied artifact root."""
+    """`mlflow server` with a given backend store and an artifact root it proxies (or, with
+    serve_artifacts False, one its clients write themselves: shared storage)."""
 
     def __init__(self, backend_uri: str, artifacts: Path, log: Path, *, workers: int = 2,
-                 app_name: str | None = None, env: dict[str, str] | None = None, cpus: str | None = None) -> None:
+                 app_name: str | None = None, env: dict[str, str] | None = None, cpus: str | None = None,
+                 serve_artifacts: bool = True) -> None:
         """app_name: `--app-name` (e.g. "basic-auth", with env carrying MLFLOW_AUTH_CONFIG_PATH
         and the admin's password; see basic_auth_env); cpus: a `taskset -c` list the server
-        and its workers are pinned to; env: extra variables of the server's environment."""
+        and its workers are pinned to; env: extra variables of the server's environment;
+        serve_artifacts False: `--no-serve-artifacts`, new experiments' artifacts under
+        `artifacts` as a file URI, which clients write to and read from directly (as they
+        would an NFS mount or a bucket every node reaches), not through the server."""
         self.port = free_port()
         self.uri = f"http://127.0.0.1:{self.port}"
         self.backend_uri, self.artifacts, self.log = backend_uri, artifacts, log
         self.workers, self.app_name, self.env, self.cpus = workers, app_name, dict(env or {}), cpus
+        self.serve_artifacts = serve_artifacts
         self.proc: subprocess.Popen | None = None
 
     @property
@@ -43,8 +49,9 @@ class MlflowServer:
 
     def start(self, timeout: float = 120) -> MlflowServer:
         mlflow_bin = Path(sys.executable).with_name("mlflow")
-        cmd = [str(mlflow_bin), "server", "--backend-store-uri", self.backend_uri,
-               "--artifacts-destination", str(self.artifacts), "--serve-artifacts",
+        artifacts = (["--artifacts-destination", str(self.artifacts), "--serve-artifacts"] if self.serve_artifacts
+                     else ["--default-artifact-root", Path(self.artifacts).resolve().as_uri(), "--no-serve-artifacts"])
+        cmd = [str(mlflow_bin), "server", "--backend-store-uri", self.backend_uri, *artifacts,
                "--host", "127.0.0.1", "--port", str(self.port),
                "--allowed-hosts", f"127.0.0.1:{self.port},localhost:{self.port}", "--workers", str(self.workers)]
         if self.app_name:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -68,7 +70,8 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     import mlflow
     import mlflow.pytorch
     import torch
-    from mlflow.entities import LoggedModelOutput, Metric
+    from mlflow.entities import LoggedModelOutput, LoggedModelStatus, Metric
+    from mlflow.models import Model
 
     from pgservice.engine.policy import export_mlp
 
@@ -83,21 +86,31 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     experiment_id, params = known
     model = mlflow.initialize_logged_model(name=name, source_run_id=run_id, experiment_id=experiment_id,
                                            params=dict(params), model_type="pgservice-" + name)
-    with _export_once():
-        info = mlflow.pytorch.log_model(
-            module,
-            name=name,
-            model_id=model.model_id,
-            input_example=example,
-            pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-            serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
-            # MLflow would load the saved model back and replay the example through it (a
-            # quarter of the time per model); tests/integration load and replay logged models.
-            validate_serving_input=False,
-        )
+    # What mlflow.pytorch.log_model(model_id=...) does, by the public calls it makes, less its
+    # two get_logged_model requests (the model just created, and again for the ModelInfo it
+    # returns): the flavor's save_model into a directory, its files into the model's
+    # artifacts, the model READY (FAILED if any step fails). The MLmodel is the one log_model
+    # writes in a run: the logged model's artifact location, id and source run.
+    try:
+        with tempfile.TemporaryDirectory() as tmp, _export_once():
+            path = os.path.join(tmp, "model")
+            mlflow.pytorch.save_model(
+                module,
+                path,
+                mlflow_model=Model(artifact_path=model.artifact_location, run_id=run_id,
+                                   model_uuid=model.model_id, model_id=model.model_id),
+                input_example=example,
+                pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+                serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
+            )
+            client.log_model_artifacts(model.model_id, path)
+    except Exception:
+        client.finalize_logged_model(model.model_id, LoggedModelStatus.FAILED)
+        raise
+    client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
     client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
     ts = int(time.time() * 1000)
-    return info.model_uri, [Metric(k, float(v), ts, 0, model_id=model.model_id) for k, v in (metrics or {}).items()]
+    return f"models:/{model.model_id}", [Metric(k, float(v), ts, 0, model_id=model.model_id) for k, v in (metrics or {}).items()]
 
 
 @contextmanager

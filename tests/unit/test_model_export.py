@@ -56,6 +56,35 @@ def test_every_logged_model_replays_its_own_weights(store):
                 np.testing.assert_allclose(loaded(x).numpy(), source(x).numpy(), rtol=1e-6, atol=1e-6)
 
 
+def test_a_logged_model_is_ready_linked_to_its_run_and_loads_as_mlflow_logs_it(store, monkeypatch):
+    """log_torch_model makes by public calls what mlflow.pytorch.log_model(model_id=...) makes,
+    without its two reads of the model it just created: a READY logged model in the run's
+    experiment with the run's params, an output of the run, whose MLmodel names it and its
+    run, loadable as a pytorch model and as a pyfunc with a dynamic batch."""
+    from pgservice.tracking import artifacts
+
+    uri, experiment_id = store
+    client = mlflow.MlflowClient(uri)
+    run_id = client.create_run(experiment_id).info.run_id
+    reads = []
+    real = mlflow.MlflowClient.get_logged_model
+    monkeypatch.setattr(mlflow.MlflowClient, "get_logged_model",
+                        lambda self, model_id: reads.append(model_id) or real(self, model_id))
+    model_uri, metrics = artifacts.log_torch_model(uri, run_id, "actor", _mlp(0, (4, 64, 2)), True,
+                                                   {"validation_mean": 480.0}, (experiment_id, {"gamma": "0.99"}))
+    assert reads == []
+    model_id = model_uri.removeprefix("models:/")
+    model = client.get_logged_model(model_id)
+    assert (str(model.status), model.source_run_id, model.experiment_id, model.params) == \
+        ("READY", run_id, experiment_id, {"gamma": "0.99"})
+    assert [o.model_id for o in client.get_run(run_id).outputs.model_outputs] == [model_id]
+    assert [(m.key, m.value, m.model_id) for m in metrics] == [("validation_mean", 480.0, model_id)]
+    mlflow.set_tracking_uri(uri)
+    info = mlflow.models.get_model_info(model_uri)
+    assert (info.model_id, info.run_id, info.flavors.keys() >= {"pytorch", "python_function"}) == (model_id, run_id, True)
+    assert mlflow.pyfunc.load_model(model_uri).predict(np.zeros((5, 4), np.float32)).shape == (5, 2)
+
+
 def test_the_warm_up_traces_the_architectures_to_come(store, monkeypatch):
     """WarmUp names the models' architectures (Trainer.architectures): the first real model
     of each is not traced again, and holds its own weights, not the warm-up's zeros."""
