@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import threading
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -12,6 +13,9 @@ import numpy as np
 
 # torch.export's programs by architecture, for this process (the tracking writer's): see _export_once.
 _PROGRAMS: dict[tuple, tuple] = {}
+# torch.export is not thread-safe ("Refusing to stomp on existing FakeTensor reducer" when two
+# threads export at once): a model's local save holds this; its requests do not.
+_SAVING = threading.Lock()
 
 
 def _histogram_axes():
@@ -92,17 +96,18 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     # artifacts, the model READY (FAILED if any step fails). The MLmodel is the one log_model
     # writes in a run: the logged model's artifact location, id and source run.
     try:
-        with tempfile.TemporaryDirectory() as tmp, _export_once():
+        with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "model")
-            mlflow.pytorch.save_model(
-                module,
-                path,
-                mlflow_model=Model(artifact_path=model.artifact_location, run_id=run_id,
-                                   model_uuid=model.model_id, model_id=model.model_id),
-                input_example=example,
-                pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
-                serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
-            )
+            with _SAVING, _export_once():
+                mlflow.pytorch.save_model(
+                    module,
+                    path,
+                    mlflow_model=Model(artifact_path=model.artifact_location, run_id=run_id,
+                                       model_uuid=model.model_id, model_id=model.model_id),
+                    input_example=example,
+                    pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],
+                    serialization_format="pt2",  # a torch.export program, not a pickle (README: secure defaults)
+                )
             client.log_model_artifacts(model.model_id, path)
     except Exception:
         client.finalize_logged_model(model.model_id, LoggedModelStatus.FAILED)
@@ -206,7 +211,7 @@ def warm_up(models: bool = True, architectures: list | None = None) -> None:
                 tensors = []
                 for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
                     tensors += [torch.zeros(fan_in, fan_out), torch.zeros(1, fan_out)]
-                with _export_once():  # the example as log_torch_model's: 8 rows
+                with _SAVING, _export_once():  # the example as log_torch_model's: 8 rows
                     mlflow.pytorch.save_model(export_mlp(tensors, softmax), f"{scratch}/model{i}",
                                               input_example=np.zeros((8, sizes[0]), dtype=np.float32),
                                               pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],

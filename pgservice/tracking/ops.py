@@ -106,20 +106,26 @@ class RunStore:
         """Metric points (and tags) into runs ((run id, points, tags), in order), by MLflow's
         log_batch: one request a run (and 1000 entities), with what is deferred for the run.
 
-        The parts of one run are joined first, in their order (a later tag's value wins, as
-        it would have one request later): a merged write holds a trial run's `progress` point
-        of every report since the last write, each a part of its own, and the server pays
-        ~10 ms of CPU a request however few points it carries. Runs are written in the order
-        they first appear; nothing orders one run's rows against another's."""
+        The parts of one run are joined: a merged write holds a trial run's `progress` point
+        of each report since the last write, each a part of its own, and the server pays
+        ~10 ms of CPU a request however few points it carries. A tag may claim what came
+        before it (the set's committed update: every run's points up to there), so a part
+        with tags ends a group: what came before it is written first, its own run last, and
+        nothing after it is written before it. Points alone claim nothing: within a group,
+        runs go in the order they first appear."""
         from mlflow.entities import Metric
 
-        joined: dict[str, tuple[list, dict[str, str]]] = {}
+        group: dict[str, tuple[list, dict[str, str]]] = {}
         for run_id, points, tags in parts:
-            metrics, all_tags = joined.setdefault(run_id, ([], {}))
+            metrics, all_tags = group.setdefault(run_id, ([], {}))
             metrics.extend(Metric(k, v, ts, step) for k, v, ts, step in points)
-            all_tags.update(tags or {})
-        for run_id, (metrics, all_tags) in joined.items():
-            self.write(run_id, metrics=metrics, tags=all_tags or None)
+            if tags:
+                all_tags.update(tags)
+                for rid in [r for r in group if r != run_id] + [run_id]:
+                    self.write(rid, metrics=group[rid][0], tags=group[rid][1] or None)
+                group = {}
+        for rid, (metrics, all_tags) in group.items():
+            self.write(rid, metrics=metrics, tags=all_tags or None)
 
     def experiment_id(self, name: str) -> str:
         if name not in self.experiments:

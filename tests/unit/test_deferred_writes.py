@@ -65,27 +65,68 @@ def test_a_write_larger_than_one_batch_is_split_within_mlflows_limits(uri):
     assert len(store.client.get_metric_history(run.info.run_id, "m")) == 2500
 
 
+def _batches_by_run(store: RunStore) -> list:
+    """(run key, metric points, tags) of each log_batch the store's (real) client makes."""
+    calls = []
+    real = store.client.log_batch
+    keys = {v: k for k, v in store.runs.items()}
+
+    def log_batch(run_id, metrics=(), params=(), tags=(), **kw):
+        calls.append((keys[run_id], [(m.key, m.step) for m in metrics], {t.key: t.value for t in tags}))
+        return real(run_id, metrics=metrics, params=params, tags=tags, **kw)
+
+    store.client.log_batch = log_batch
+    return calls
+
+
 def test_a_merged_write_sends_one_request_a_run_however_many_parts_it_holds(uri):
     """A merged write holds a trial run's `progress` point of each report since the last one,
-    each a part of its own, between other runs' parts: one log_batch a run, every point kept
-    in its order, a later part's tag value the one that stays."""
+    each a part of its own, between the repetitions' parts: one log_batch a run, every point
+    kept in its order."""
     from pgservice.tracking.ops import LogMetricsMany
 
     store = RunStore(uri)
     for key in ("set", "rep0", "rep1"):
         CreateRun(key, "e", None, key, {}, {}).apply(store)
-    calls = _count_batches(store)
-    parts = [LogMetrics("set", [("progress", float(i), 5, i)], {"mark": str(i)}) for i in range(17)]
+    calls = _batches_by_run(store)
+    parts = [LogMetrics("set", [("progress", float(i), 5, i)]) for i in range(17)]
     parts.insert(5, LogMetrics("rep0", [("sigma", 0.5, 5, 0), ("sigma", 0.4, 5, 1)]))
-    parts.insert(9, LogMetrics("rep1", [("sigma", 0.3, 5, 0)], {"status": "solved"}))
+    parts.insert(9, LogMetrics("rep1", [("sigma", 0.3, 5, 0)]))
     parts.append(LogMetrics("rep0", [("sigma", 0.2, 5, 2)]))
     LogMetricsMany(parts).apply(store)
-    assert sorted(calls) == sorted([(17, 0, 1), (3, 0, 0), (1, 0, 1)]), calls
+    assert calls == [("set", [("progress", i) for i in range(17)], {}),
+                     ("rep0", [("sigma", 0), ("sigma", 1), ("sigma", 2)], {}), ("rep1", [("sigma", 0)], {})]
     history = store.client.get_metric_history(store.runs["set"], "progress")
     assert [(m.step, m.value) for m in history] == [(i, float(i)) for i in range(17)]
     assert [m.value for m in store.client.get_metric_history(store.runs["rep0"], "sigma")] == [0.5, 0.4, 0.2]
-    assert store.client.get_run(store.runs["set"]).data.tags["mark"] == "16"
-    assert store.client.get_run(store.runs["rep1"]).data.tags["status"] == "solved"
+
+
+def test_a_tag_in_a_merged_write_is_written_after_everything_before_it_and_before_what_follows(uri):
+    """The set's committed-update tag claims every run's points before it (a resumed trial
+    skips what it claims): joining a run's parts never writes a claim before what it claims,
+    nor a point after it before it; points without tags still go one request a run."""
+    from pgservice.tracking.ops import LogMetricsMany
+
+    store = RunStore(uri)
+    for key in ("set", "rep0", "rep1"):
+        CreateRun(key, "e", None, key, {}, {}).apply(store)
+    calls = _batches_by_run(store)
+    LogMetricsMany([
+        LogMetrics("set", [("progress", 1.0, 5, 1)]),
+        LogMetrics("rep0", [("sigma", 0.5, 5, 0)]),
+        LogMetrics("rep1", [("sigma", 0.5, 5, 0)]),
+        LogMetrics("set", [("progress", 2.0, 5, 2)], {"pgservice.committed_update": "2"}),
+        LogMetrics("rep0", [("sigma", 0.4, 5, 1)]),
+        LogMetrics("set", [("progress", 3.0, 5, 3)]),
+        LogMetrics("rep0", [("sigma", 0.3, 5, 2)], {"status": "solved"}),
+        LogMetrics("rep1", [("sigma", 0.3, 5, 1)]),
+    ]).apply(store)
+    assert calls == [
+        ("rep0", [("sigma", 0)], {}), ("rep1", [("sigma", 0)], {}),
+        ("set", [("progress", 1), ("progress", 2)], {"pgservice.committed_update": "2"}),
+        ("set", [("progress", 3)], {}), ("rep0", [("sigma", 1), ("sigma", 2)], {"status": "solved"}),
+        ("rep1", [("sigma", 1)], {}),
+    ]
 
 
 def test_a_barrier_answers_once_the_deferred_writes_are_in_mlflow(uri):

@@ -85,6 +85,25 @@ def test_a_logged_model_is_ready_linked_to_its_run_and_loads_as_mlflow_logs_it(s
     assert mlflow.pyfunc.load_model(model_uri).predict(np.zeros((5, 4), np.float32)).shape == (5, 2)
 
 
+def test_models_logged_from_several_threads_at_once_all_log(store):
+    """torch.export is not thread-safe: log_torch_model from threads (the load benchmark's
+    replay plays several trials' writers in one process) exports one at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pgservice.tracking import artifacts
+
+    uri, experiment_id = store
+    client = mlflow.MlflowClient(uri)
+    artifacts._PROGRAMS.clear()
+    sizes = [(4, 16 + 8 * i, 2) for i in range(6)]  # six architectures: each one traced
+    runs = [client.create_run(experiment_id).info.run_id for _ in sizes]
+    with ThreadPoolExecutor(6) as pool:
+        uris = list(pool.map(lambda a: artifacts.log_torch_model(uri, a[0], "actor", _mlp(0, a[1]), True)[0],
+                             zip(runs, sizes)))
+    assert len(set(uris)) == 6
+    assert all(str(client.get_logged_model(u.removeprefix("models:/")).status) == "READY" for u in uris)
+
+
 def test_the_warm_up_traces_the_architectures_to_come(store, monkeypatch):
     """WarmUp names the models' architectures (Trainer.architectures): the first real model
     of each is not traced again, and holds its own weights, not the warm-up's zeros."""
