@@ -75,7 +75,9 @@ class RunStore:
 
     def write(self, run_id: str, metrics: list | None = None, tags: dict[str, str] | None = None) -> None:
         """One log_batch (or as few as MLflow's limits allow) of these metrics (entities) and
-        tags with what is deferred for the run; the deferred writes are done once it returns."""
+        tags with what is deferred for the run; the deferred writes are done once it returns.
+        Split, the tags go with the last requests: a tag may claim the points before it (the
+        set's committed update), so none is written before the run's points are."""
         from mlflow.entities import Param, RunTag
 
         held = self.deferred.get(run_id)
@@ -86,9 +88,11 @@ class RunStore:
         t = [RunTag(k, v) for k, v in all_tags.items()]
         while p or t or items:
             bp, p = p[:PARAM_BATCH], p[PARAM_BATCH:]
-            bt, t = t[:TAG_BATCH], t[TAG_BATCH:]
-            room = METRIC_BATCH - len(bp) - len(bt)
-            bm, items = items[:room], items[room:]
+            bm, items = items[:METRIC_BATCH - len(bp)], items[METRIC_BATCH - len(bp):]
+            bt = []
+            if not p and not items:  # the run's last points are in this request: its tags may join them
+                room = min(TAG_BATCH, METRIC_BATCH - len(bp) - len(bm))
+                bt, t = t[:room], t[room:]
             self.client.log_batch(run_id, metrics=bm, params=bp, tags=bt)
         self.deferred.pop(run_id, None)
 

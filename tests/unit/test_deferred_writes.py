@@ -129,6 +129,22 @@ def test_a_tag_in_a_merged_write_is_written_after_everything_before_it_and_befor
     ]
 
 
+def test_a_split_write_sends_its_tags_with_the_runs_last_points(uri):
+    """A tag may claim the points before it (the set's committed update): a write split by
+    MLflow's limits sends its tags only in the request with the run's last points."""
+    store = RunStore(uri)
+    CreateRun("set", "e", None, "r", {}, {f"p{i}": "x" for i in range(30)}).apply(store)
+    calls = _count_batches(store)
+    LogMetrics("set", [("progress", float(i), 5, i) for i in range(2500)],
+               {"pgservice.committed_update": "2500", **{f"t{i}": "y" for i in range(120)}}).apply(store)
+    assert all(p <= 100 and t <= 100 and m + p + t <= 1000 for m, p, t in calls), calls
+    last_points = max(i for i, (m, _, _) in enumerate(calls) if m)
+    assert all(t == 0 for _, _, t in calls[:last_points]) and calls[last_points][2] > 0, calls
+    run = store.client.get_run(store.runs["set"])
+    assert run.data.tags["pgservice.committed_update"] == "2500" and len(run.data.params) == 30
+    assert len(store.client.get_metric_history(run.info.run_id, "progress")) == 2500
+
+
 def test_a_barrier_answers_once_the_deferred_writes_are_in_mlflow(uri):
     from mlflow import MlflowClient
 
