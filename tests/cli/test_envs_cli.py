@@ -3,8 +3,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 import yaml
@@ -117,11 +120,26 @@ def test_envpool_not_installed_is_one_line_exit_2(tmp_path):
     proc = run_cli(["train", "--env", "Acrobot-v1", "--env-backend", "envpool", "--no-progress"], tmp_path,
                    env={"PYTHONPATH": str(shadow)})
     check_one_line_exit_2(proc, "pgservice[envpool]")
-    # auto falls back to Gymnasium's SyncVectorEnv without it
+    # auto falls back to Gymnasium's SyncVectorEnv without it: the backend auto resolves to
+    # in that Python (what the trainer builds its pool with), and train trains on it
+    probe = ("from pgservice.engine.envs import describe_env; "
+             "i = describe_env('Acrobot-v1', 'auto'); print(i.backend, i.native_vector_env)")
+
+    def resolved(pythonpath: str) -> str:
+        got = subprocess.run([sys.executable, "-c", probe], cwd=tmp_path, capture_output=True, text=True,
+                             env={**os.environ, "PYTHONPATH": pythonpath}, timeout=300)
+        assert got.returncode == 0, got.stderr[-2000:]
+        return got.stdout.strip().splitlines()[-1]
+
+    assert resolved(os.pathsep.join([str(shadow), str(REPO)])) == "gymnasium False"  # gym.make_vec: SyncVectorEnv
+    if importlib.util.find_spec("envpool") is not None:  # installed (the envpool extra): auto takes it otherwise
+        assert resolved(str(REPO)) == "envpool False"
     proc = run_cli(["train", "--env", "Acrobot-v1", "--repetitions", "1", "--budget", "100", "--validation-episodes",
                     "5", "--no-progress", "--no-log-models", "--output", "out.json"], tmp_path,
                    env={"PYTHONPATH": str(shadow)})
     assert proc.returncode == 0, proc.stderr[-2000:]
+    out = json.loads((tmp_path / "out.json").read_text())
+    assert out["repetitions"][0]["train_episodes"] >= 100, out["repetitions"][0]
 
 
 def test_box_actor_is_logged_as_unclipped_mean_actions(tmp_path):
