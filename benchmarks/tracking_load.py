@@ -52,6 +52,7 @@ import json
 import os
 import platform
 import queue
+import re
 import resource
 import secrets
 import statistics
@@ -124,7 +125,6 @@ class Server:
         if mode != "plain":
             env = basic_auth_env(scratch / "auth", self.db.uri, ADMIN[1], admin_username=ADMIN[0],
                                  cache_ttl_seconds=0 if mode == "auth-nocache" else 600)
-        self.artifacts_mode = artifacts
         self.server = MlflowServer(self.db.uri, self.artifacts, scratch / "server.log", workers=workers,
                                    app_name=None if mode == "plain" else "basic-auth", env=env, cpus=cpus,
                                    serve_artifacts=artifacts == "proxied")
@@ -174,7 +174,7 @@ class Server:
             s.get(f"{api}/runs/get", params={"run_id": run}, auth=auth, timeout=30).raise_for_status()
             s.post(f"{api}/runs/search", json={"experiment_ids": [exp], "max_results": 1}, auth=auth,
                    timeout=30).raise_for_status()
-            if self.artifacts_mode == "proxied":
+            if self.server.serve_artifacts:
                 s.put(f"{self.uri}/api/2.0/mlflow-artifacts/artifacts/{exp}/{run}/artifacts/warm.txt", data=b"warm",
                       auth=auth, timeout=30).raise_for_status()
             s.post(f"{api}/runs/update", json={"run_id": run, "status": "FINISHED"}, auth=auth,
@@ -450,8 +450,6 @@ def _time_requests() -> None:
 def endpoint(method: str, path: str) -> str:
     """A request's endpoint without its ids: `POST runs/log-batch`, `GET logged-models/{id}`,
     an artifact upload by its file's name (`PUT artifacts/MLmodel`, chunks' ranges dropped)."""
-    import re
-
     path = path.split("?")[0]
     if "/mlflow-artifacts/" in path:
         name = re.sub(r"_\d{9}-\d{9}", "", path.rsplit("/", 1)[-1])
@@ -542,7 +540,6 @@ def _writer_env() -> None:
     its replay must not. Its `writer.CLIENT_ENV`; a tree from before that constant (a base
     compared against): the `os.environ.setdefault(...)` calls in its writer's source."""
     import inspect
-    import re
 
     from pgservice.tracking import writer
 

@@ -91,10 +91,11 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     model = mlflow.initialize_logged_model(name=name, source_run_id=run_id, experiment_id=experiment_id,
                                            params=dict(params), model_type="pgservice-" + name)
     # What mlflow.pytorch.log_model(model_id=...) does, by the public calls it makes, less its
-    # two get_logged_model requests (the model just created, and again for the ModelInfo it
-    # returns): the flavor's save_model into a directory, its files into the model's
-    # artifacts, the model READY (FAILED if any step fails). The MLmodel is the one log_model
-    # writes in a run: the logged model's artifact location, id and source run.
+    # own get_logged_model reads (the model just created, the ModelInfo it returns; the one
+    # log_model_artifacts makes for the artifact location stays): the flavor's save_model into
+    # a directory, its files into the model's artifacts, the model READY (FAILED if any step
+    # fails). The MLmodel is the one log_model writes in a run: the logged model's artifact
+    # location, id and source run.
     try:
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "model")
@@ -115,7 +116,8 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     client.finalize_logged_model(model.model_id, LoggedModelStatus.READY)
     client.log_outputs(run_id, [LoggedModelOutput(model.model_id, step=0)])
     ts = int(time.time() * 1000)
-    return f"models:/{model.model_id}", [Metric(k, float(v), ts, 0, model_id=model.model_id) for k, v in (metrics or {}).items()]
+    own = [Metric(k, float(v), ts, 0, model_id=model.model_id) for k, v in (metrics or {}).items()]
+    return f"models:/{model.model_id}", own
 
 
 @contextmanager

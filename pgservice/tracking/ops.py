@@ -125,11 +125,14 @@ class RunStore:
             metrics.extend(Metric(k, v, ts, step) for k, v, ts, step in points)
             if tags:
                 all_tags.update(tags)
-                for rid in [r for r in group if r != run_id] + [run_id]:
-                    self.write(rid, metrics=group[rid][0], tags=group[rid][1] or None)
+                group[run_id] = group.pop(run_id)  # the tagged run last
+                self._write_group(group)
                 group = {}
-        for rid, (metrics, all_tags) in group.items():
-            self.write(rid, metrics=metrics, tags=all_tags or None)
+        self._write_group(group)
+
+    def _write_group(self, group: dict[str, tuple[list, dict[str, str]]]) -> None:
+        for run_id, (metrics, tags) in group.items():
+            self.write(run_id, metrics=metrics, tags=tags or None)
 
     def experiment_id(self, name: str) -> str:
         if name not in self.experiments:
