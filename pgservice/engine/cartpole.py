@@ -16,8 +16,8 @@ over many seeds and actions), with fewer calls:
 - no assertion on the actions: the engine's distributions draw them from the space (an
   action array of another dtype or shape takes Gymnasium's step, checks and errors).
 
-It is used only where it is exact: a CartPoleVectorEnv built by gymnasium.make_vec with
-Gymnasium's own reward and integrator (`speed_up`).
+It is used only where it is exact: an env id registered with Gymnasium's CartPoleVectorEnv,
+its own reward and integrator (`make_vector_env`, which builds it through make_vec).
 """
 
 from __future__ import annotations
@@ -63,10 +63,28 @@ class FastCartPoleStep(CartPoleVectorEnv):
 
 
 
-def speed_up(env):
-    """The env with FastCartPoleStep's step where that is exact (Gymnasium's CartPole vector
-    env, its reward and Euler integrator, force 10); any other env as it is."""
-    if (type(env) is CartPoleVectorEnv and not env._sutton_barto_reward and env.kinematics_integrator == "euler"
-            and env.force_mag == 10.0):
-        env.__class__ = FastCartPoleStep
-    return env
+# Gymnasium's own CartPole vector class, as its registrations name it.
+GYMNASIUM_VECTOR_CLASS = "gymnasium.envs.classic_control.cartpole:CartPoleVectorEnv"
+
+
+def make_vector_env(env_id: str, num_envs: int):
+    """gymnasium.make_vec(env_id, num_envs), with FastCartPoleStep where that is exact: an id
+    registered with Gymnasium's CartPole vector class and without Sutton and Barto's reward
+    (FastCartPoleStep is built from a copy of its spec naming it instead, through
+    make_vec's own path). Gymnasium's integrator and force are checked on the built env; any
+    other env, or a CartPole built otherwise, is make_vec's own."""
+    import dataclasses
+
+    import gymnasium as gym
+
+    try:
+        spec = gym.spec(env_id)
+    except gym.error.Error:  # an id make_vec resolves itself (module:Env-v0), or errors on
+        spec = None
+    if (spec is not None and spec.vector_entry_point in (GYMNASIUM_VECTOR_CLASS, CartPoleVectorEnv)
+            and not spec.kwargs.get("sutton_barto_reward", False)):
+        env = gym.make_vec(dataclasses.replace(spec, vector_entry_point=FastCartPoleStep), num_envs=num_envs)
+        if type(env) is FastCartPoleStep and env.kinematics_integrator == "euler" and env.force_mag == 10.0:
+            return env
+        env.close()
+    return gym.make_vec(env_id, num_envs=num_envs)

@@ -21,7 +21,7 @@ from functools import lru_cache
 import gymnasium as gym
 import numpy as np
 
-from pgservice.engine.cartpole import speed_up
+from pgservice.engine.cartpole import make_vector_env
 from pgservice.engine.config import ConfigError, short_repr
 
 BACKENDS = ("auto", "gymnasium", "envpool")
@@ -268,7 +268,7 @@ class VectorEnvPool:
             if self.backend == "envpool":
                 env = EnvPoolVector(self.env_id, num_envs, self.threads)
             else:
-                env = speed_up(gym.make_vec(self.env_id, num_envs=num_envs))
+                env = make_vector_env(self.env_id, num_envs)
             self._envs[num_envs] = env
         return env
 

@@ -35,7 +35,11 @@ class _Gone:
 class MarkScheduler(TrialScheduler):
     """Tune's scheduler, shown each trial's mark results once; everything else passed through."""
 
-    _supports_buffered_results = False
+    @property
+    def supports_buffered_results(self) -> bool:
+        """Never: Tune would hand several results at once (TUNE_RESULT_BUFFER_LENGTH), and the
+        marks are judged one by one (Tune then forces the buffer to one result)."""
+        return False
 
     def __init__(self, inner, time_attr: str) -> None:
         super().__init__()
@@ -114,15 +118,25 @@ class SchedulerState(Callback):
 
     def __init__(self) -> None:
         self.pending: bytes | None = None
+        self.saved_by: str | None = None  # the Ray version that saved the pending state
 
     def get_state(self) -> dict | None:
-        return {"scheduler": _ACTIVE[0].dump()} if _ACTIVE else None
+        import ray
+
+        return {"scheduler": _ACTIVE[0].dump(), "ray": ray.__version__} if _ACTIVE else None
 
     def set_state(self, state: dict) -> None:
-        self.pending = state.get("scheduler")
+        self.pending, self.saved_by = state.get("scheduler"), state.get("ray")
 
     def on_step_begin(self, iteration, trials, **info) -> None:
         # After Tune re-added the restored trials, before any of them runs or reports.
         if self.pending is not None and _ACTIVE:
-            _ACTIVE[0].load(self.pending, trials)
+            try:
+                _ACTIVE[0].load(self.pending, trials)
+            except Exception as err:  # the pickle holds Tune's own scheduler, as the Ray that saved it had it
+                import ray
+
+                saved = getattr(self, "saved_by", None) or "(version not recorded)"
+                raise RuntimeError(f"--resume: the sweep's scheduler state, saved by Ray {saved}, does not load "
+                                   f"into Ray {ray.__version__} ({type(err).__name__}: {err})") from None
             self.pending = None

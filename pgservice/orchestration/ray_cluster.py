@@ -22,7 +22,10 @@ WORKER_PRELOAD = ("torch", "gymnasium", "pgservice.engine.trainer", "pgservice.o
 # a second when more are idle than the CPUs not reserved, and Tune reserves its trials' CPUs
 # (placement groups) before it creates their actors: the prestarted workers, idle since they
 # started, were killed then and new ones started in their place. A minute instead.
-LOCAL_SYSTEM_CONFIG = {"preload_python_modules": list(WORKER_PRELOAD), "idle_worker_killing_time_threshold_ms": 60_000}
+# Set as Ray's environment overrides of its system config (RAY_<name>), as a `ray start`
+# cluster takes them (docker/compose.yaml): ray.init's `_system_config` is "testing only".
+LOCAL_RAY_ENV = {"RAY_preload_python_modules": ",".join(WORKER_PRELOAD),
+                 "RAY_idle_worker_killing_time_threshold_ms": "60000"}
 
 # What Tune puts in its trial actors' runtime env by default (ray.tune.execution.class_cache:
 # DEFAULT_ENV_VARS). A local Ray's processes inherit the driver's environment: set here before
@@ -96,6 +99,8 @@ def init_ray(address: str | None) -> None:
 def _init_ray(address: str | None) -> None:
     import ray
 
+    from pgservice.orchestration.ray_internals import local_init_kwargs
+
     if ray.is_initialized():
         return
     kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
@@ -104,7 +109,7 @@ def _init_ray(address: str | None) -> None:
         if host.startswith("127.") or host == "localhost":
             # A cluster on loopback: keep the driver there too (Ray would pick this
             # machine's other address and not find itself among the nodes).
-            kwargs["_node_ip_address"] = "127.0.0.1"
+            kwargs.update(local_init_kwargs())
         try:
             ray.init(address=address, **kwargs)
         except Exception as err:  # noqa: BLE001 - auth, version and connection failures alike
@@ -113,12 +118,12 @@ def _init_ray(address: str | None) -> None:
         # address="local": a new Ray of its own, even when a `ray start` cluster runs on this
         # machine (ray.init() without an address would join that one, and refuse num_cpus).
         global _LOCAL_RAY
-        for key, value in TUNE_DEFAULT_ENV.items():
+        for key, value in {**TUNE_DEFAULT_ENV, **LOCAL_RAY_ENV}.items():
             os.environ.setdefault(key, value)
         inherited = dict(os.environ)  # what Ray's processes, spawned by ray.init, start with
         with _unused_daemons_skipped():
-            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, _node_ip_address="127.0.0.1",
-                     _system_config=LOCAL_SYSTEM_CONFIG, **kwargs)
+            ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, **local_init_kwargs(),
+                     **kwargs)
         _LOCAL_RAY = (ray.get_runtime_context().gcs_address, inherited)
 
 

@@ -65,10 +65,13 @@ def error_line(error: BaseException | str) -> str:
 
 
 def trial_ids_by_path(grid) -> dict[str, str]:
-    """Trial path -> trial id for every trial of a result grid (from Tune's trials: a result
-    that reported no metrics does not carry its id)."""
-    trials = getattr(getattr(grid, "_experiment_analysis", None), "trials", None) or []
-    return {str(t.path): t.trial_id for t in trials}
+    """Trial path -> trial id for every trial of a result grid's experiment (a result that
+    reported no metrics does not carry its id): Tune's trials as its public
+    ExperimentAnalysis reads them from the experiment's storage, where the grid was read."""
+    from ray.tune import ExperimentAnalysis
+
+    analysis = ExperimentAnalysis(grid.experiment_path, storage_filesystem=grid.filesystem)
+    return {str(t.path): t.trial_id for t in analysis.trials}
 
 
 def _trial_id(res, ids: dict[str, str]) -> str | None:

@@ -22,15 +22,16 @@ from pgservice.orchestration.checkpoints import check_checkpoints
 from pgservice.orchestration.confirm import confirm_winner
 from pgservice.orchestration.fault_injection import fault_from_environment
 from pgservice.orchestration.ray_cluster import cluster_cpus, init_ray, trials_in_prestarted_workers
+from pgservice.orchestration.ray_internals import RestoreFailed
 from pgservice.orchestration.registry import mark_confirmed, register_best
 from pgservice.orchestration.results import results_csv, sweep_entries, trial_ids_by_path
 from pgservice.orchestration.resume import drop_superseded
 from pgservice.orchestration.schedulers import make_scheduler
 from pgservice.orchestration.search import ray_samplers, search_algorithm, variant_grid
 from pgservice.orchestration.spec import SweepSpec
-from pgservice.orchestration.trial import STOP_SECONDS, run_trial
+from pgservice.orchestration.trainable import make_trainable
+from pgservice.orchestration.trial_process import STOP_SECONDS
 from pgservice.orchestration.tune_storage import (
-    RestoreFailed,
     check_saved_state,
     no_restart_on_a_failed_restore,
     storage_filesystem,
@@ -161,7 +162,7 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     from pgservice.orchestration.mark_scheduler import SchedulerState
     from pgservice.orchestration.searcher_catch_up import SearcherCatchUp
 
-    trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
+    trainable = make_trainable(asdict(spec))
     path = str(spec.directory)
     if restore:
         check_saved_state(spec.directory)

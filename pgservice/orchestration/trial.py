@@ -1,6 +1,7 @@
-"""The Tune trainable: one hyperparameter set (a trial), all its repetitions in one Trainer.
+"""One attempt of a trial (a hyperparameter set, all its repetitions in one Trainer).
 
-`run_trial` builds the set's TrainConfig from the sampled point, opens (or, restored from a
+`TrialAttempt` (run by orchestration/trainable.py's `run_trial`) builds the set's
+TrainConfig from the sampled point, opens (or, restored from a
 checkpoint, adopts) its MLflow runs, runs the engine's Trainer step by step, reports its
 intermediate result (orchestration/progress.py) to Tune every `report_episodes` episodes
 (handing its MLflow writes to the writer process, which writes them while the trainer goes
@@ -11,10 +12,11 @@ reports once the writer has made them, and its first checkpoint at the latest. R
 inside the trial to the configured tracking URI: sweep run (created by the driver) -> trial
 run -> one run per repetition, exactly as `pgservice train` logs them.
 
-When Tune stops the trial (its scheduler, the sweep ending, a pause), `tune.report` raises
-SystemExit(0) in the trial: what the trial logged up to there is written (nothing logged is
-lost; a restored attempt skips what MLflow holds) and its open runs end KILLED. The driver
-marks a pruned trial's runs afterwards (orchestration/sweep.py).
+When Tune stops the trial (its scheduler, the sweep ending, a pause), SystemExit(0) is
+raised in the trial at its next step or report (orchestration/trial_process.py): what the
+trial logged up to there is written (nothing logged is lost; a restored attempt skips what
+MLflow holds) and its open runs end KILLED. The driver marks a pruned trial's runs
+afterwards (orchestration/sweep.py).
 """
 
 from __future__ import annotations
@@ -23,45 +25,23 @@ import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from pgservice.engine.config import describe_values
 from pgservice.engine.events import FanOutReporter
-from pgservice.orchestration.checkpoints import CHECKPOINT_FILE, checkpoint_directory, load_trial_state
+from pgservice.orchestration.checkpoints import checkpoint_directory
 from pgservice.orchestration.fault_injection import FaultInjector
 from pgservice.orchestration.progress import episodes_trained, progress, standing_rows
 from pgservice.orchestration.results import objective_of
 from pgservice.orchestration.schedulers import AT_MARK, GRACE_UNITS, PROGRESS, may_stop_between
 from pgservice.orchestration.spec import SweepSpec
+from pgservice.orchestration.trial_process import STOP_SECONDS, raise_if_stopped, shared_writer
 from pgservice.strict_json import plain
 from pgservice.tracking.reporter import SET, MlflowReporter, now_ms
 from pgservice.tracking.schema import Kind, Metric, Tag
-from pgservice.tracking.writer import TrackingWriter
 
 if TYPE_CHECKING:  # the trainer (and torch) is imported where a trial opens, not by the driver
     from pgservice.engine.trainer import Trainer
-
-_WRITERS: dict[str, TrackingWriter] = {}
-# How long a stopped trial may take to write what it holds and end its runs (see
-# _stop_waits_for_trial).
-STOP_SECONDS = 120.0
-
-
-def shared_writer(tracking_uri: str, retry_seconds: float) -> TrackingWriter:
-    """One tracking writer per worker process and URI, reused by the trials it runs.
-
-    A writer that failed (a write it could not make) is replaced: the retried trial starts
-    from its checkpoint with a fresh one.
-    """
-    writer = _WRITERS.get(tracking_uri)
-    if writer is not None and not writer.usable:
-        writer.kill()
-        writer = None
-    if writer is None:
-        writer = _WRITERS[tracking_uri] = TrackingWriter(tracking_uri, retry_seconds=retry_seconds)
-    return writer
-
 
 class EpisodeCounter:
     """A Reporter that counts the training episodes, for Tune's intermediate results."""
@@ -76,67 +56,6 @@ class EpisodeCounter:
         pass
 
     def on_finish(self, event) -> None:
-        pass
-
-
-def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
-    """The Tune trainable: one hyperparameter set, all repetitions in one Trainer."""
-    entered = time.perf_counter()
-    import ray
-    from ray import tune
-
-    sweep = SweepSpec(**spec)
-    checkpoint = tune.get_checkpoint()
-    state = None
-    if checkpoint is not None:  # on the sweep's local (or shared) storage path: read in place
-        state = load_trial_state(Path(checkpoint.path) / CHECKPOINT_FILE)
-    trial = TrialAttempt(sweep, point, tune.get_context().get_trial_id(), ray.get_runtime_context().get_node_id(),
-                         state)
-    _stop_waits_for_trial()
-    try:
-        trial.open()
-        trial.setup_seconds = time.perf_counter() - entered
-        trial.train()
-    except BaseException as err:
-        # Mark the trial's runs FAILED (KILLED when Tune stops the trial); a retry from the
-        # checkpoint, or a paused trial resumed, adopts them again.
-        stopped = isinstance(err, (StopIteration, KeyboardInterrupt)) or (
-            isinstance(err, SystemExit) and err.code in (0, None))
-        if stopped:
-            trial.stop()
-        else:
-            trial.end_runs("FAILED")
-        raise
-    finally:
-        if trial.trainer is not None:
-            trial.trainer.pool.close()
-
-
-def _stop_waits_for_trial() -> None:
-    """Make Tune's stop of this trial wait until the trial has written what it logged.
-
-    Tune stops a trial by making its `tune.report` raise SystemExit(0) in the trial's thread
-    (TrialAttempt.stop runs then), and joins that thread with a timeout of 0 s
-    (`FunctionTrainable.cleanup`), or of TUNE_FUNCTION_THREAD_TIMEOUT_S (2 s) before it
-    reuses the process for another trial. A process it does not reuse is ended right
-    after, and its tracking writer with it: what the trial had not committed yet would be
-    lost. So the session's `finish` waits up to STOP_SECONDS (Ray 2.61's internal session;
-    without it, the stop is as quick as Tune makes it).
-    """
-    try:
-        from ray.train._internal import session as train_session
-
-        current = train_session.get_session()
-        if current is None or getattr(current, "_pgservice_patient", False):
-            return
-        finish = current.finish
-
-        def patient_finish(timeout: float | None = None):
-            return finish(timeout=max(timeout or 0.0, STOP_SECONDS))
-
-        current.finish = patient_finish
-        current._pgservice_patient = True
-    except (ImportError, AttributeError):  # another Ray: its own stop timing
         pass
 
 
@@ -212,6 +131,7 @@ class TrialAttempt:
         pause_mark = (reported // grace + 1) * grace if grace else None
         last = time.monotonic()
         while self.trainer.step():
+            raise_if_stopped(self.trial_id)
             faults.after_step(self.trainer, self.writer)
             trained = episodes_trained(self.trainer)
             at_mark = trained >= mark
@@ -301,6 +221,7 @@ class TrialAttempt:
                 tracker.send()
             with self._timed("tune_report_seconds"):
                 tune.report(metrics)
+            raise_if_stopped(self.trial_id)  # stopped while it reported (Tune's session then ended)
             return
         self._log_outage(stamp)
         self._commit(metrics, score, stamp)  # MLflow now holds what this checkpoint holds
@@ -317,6 +238,7 @@ class TrialAttempt:
         metrics.update(self.waits)
         with self._timed("checkpoint_seconds"), checkpoint_directory(state) as d:
             tune.report(metrics, checkpoint=tune.Checkpoint.from_directory(str(d)))
+        raise_if_stopped(self.trial_id)
 
     def _commit(self, metrics: dict[str, Any], score: float, stamp: int) -> None:
         """Log the objective as it stands, wait until MLflow holds everything logged, and put

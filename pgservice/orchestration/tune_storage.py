@@ -36,6 +36,7 @@ from typing import NoReturn
 import pyarrow.fs as pafs
 
 from pgservice.engine.config import ConfigError, one_line
+from pgservice.orchestration.ray_internals import Use, restore_guard
 
 log = logging.getLogger(__name__)
 TMP_MARK = ".pgservice-tmp-"
@@ -229,31 +230,9 @@ def _refuse(path: Path, err: BaseException) -> NoReturn:
                       f"({type(err).__name__}: {one_line(err, 120)})") from None
 
 
-RESTORE_FAILED = "Failed to restore the run state."  # TuneController's words, logged where it gives up
-
-
-class RestoreFailed(Exception):
-    """Tune could not restore a sweep it was asked to resume (the cause is chained)."""
-
-
-class _RaiseOnFailedRestore:
-    """A logging filter: Tune's record of a failed restore raises, inside Tune's own handler,
-    so Tune stops instead of starting the experiment over (it would train every set again)."""
-
-    def filter(self, record) -> bool:
-        if record.getMessage() == RESTORE_FAILED:
-            cause = record.exc_info[1] if record.exc_info else None
-            raise RestoreFailed(one_line(cause, 200) if cause else "no reason given") from cause
-        return True
-
-
 @contextmanager
-def no_restart_on_a_failed_restore() -> Iterator[None]:
-    """Around Tuner.fit(): a restore Tune fails (only a resume restores) raises RestoreFailed."""
-    logger = logging.getLogger("ray.tune.execution.tune_controller")
-    guard = _RaiseOnFailedRestore()
-    logger.addFilter(guard)
-    try:
-        yield
-    finally:
-        logger.removeFilter(guard)
+def no_restart_on_a_failed_restore() -> Iterator[Use]:
+    """Around Tuner.fit(): a restore Tune fails (only a resume restores) raises RestoreFailed,
+    where Tune would start the experiment over (orchestration/ray_internals.py)."""
+    with restore_guard() as use:
+        yield use

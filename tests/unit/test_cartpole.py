@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
-from pgservice.engine.cartpole import FastCartPoleStep, speed_up
+from pgservice.engine.cartpole import GYMNASIUM_VECTOR_CLASS, FastCartPoleStep, make_vector_env
 from pgservice.engine.envs import VectorEnvPool
 
 
@@ -21,7 +21,7 @@ def _actions(rng: np.random.Generator, obs: np.ndarray, steps: int) -> np.ndarra
 @pytest.mark.parametrize("env_id,num_envs,seed", [("CartPole-v1", 1, 0), ("CartPole-v1", 7, 1), ("CartPole-v1", 64, 2),
                                                   ("CartPole-v1", 200, 3), ("CartPole-v0", 33, 4)])
 def test_same_bits_as_gymnasium(env_id, num_envs, seed):
-    ours, theirs = speed_up(gym.make_vec(env_id, num_envs=num_envs)), gym.make_vec(env_id, num_envs=num_envs)
+    ours, theirs = make_vector_env(env_id, num_envs), gym.make_vec(env_id, num_envs=num_envs)
     assert type(ours) is FastCartPoleStep and type(theirs) is CartPoleVectorEnv
     assert ours.max_episode_steps == theirs.max_episode_steps
     rng = np.random.default_rng(seed)
@@ -48,24 +48,31 @@ def test_same_bits_as_gymnasium(env_id, num_envs, seed):
 
 
 def test_other_actions_take_gymnasiums_step():
-    env = speed_up(gym.make_vec("CartPole-v1", num_envs=3))
+    env = make_vector_env("CartPole-v1", 3)
     env.reset(seed=0)
     with pytest.raises(AssertionError):
         env.step(np.array([0.5, 0.0, 1.0]))  # floats: Gymnasium's own check refuses them
 
 
 def test_only_exact_envs_are_sped_up():
-    env = gym.make_vec("CartPole-v1", num_envs=2, sutton_barto_reward=True)
-    assert type(speed_up(env)) is CartPoleVectorEnv
-    acrobot = gym.make_vec("Acrobot-v1", num_envs=2, vectorization_mode="sync")
-    assert speed_up(acrobot) is acrobot and type(acrobot) is not FastCartPoleStep
+    # A CartPole registered with Sutton and Barto's reward keeps Gymnasium's class.
+    gym.register("pgservice-test/CartPoleSuttonBarto-v1", entry_point="gymnasium.envs.classic_control.cartpole:CartPoleEnv",
+                 vector_entry_point=GYMNASIUM_VECTOR_CLASS, max_episode_steps=500, kwargs={"sutton_barto_reward": True})
+    try:
+        env = make_vector_env("pgservice-test/CartPoleSuttonBarto-v1", 2)
+        assert type(env) is CartPoleVectorEnv and env.num_envs == 2
+    finally:
+        gym.registry.pop("pgservice-test/CartPoleSuttonBarto-v1")
+    assert type(make_vector_env("Acrobot-v1", 2)) is not FastCartPoleStep
+    fast = make_vector_env("CartPole-v1", 3)
+    assert type(fast) is FastCartPoleStep and fast.num_envs == 3 and fast.max_episode_steps == 500
     assert type(VectorEnvPool("CartPole-v1").get(4)) is FastCartPoleStep
 
 
 def test_any_integer_action_pushes_as_gymnasiums_arithmetic_does():
     """Off the engine's path (it sends 0 and 1): any integer a pushes with sign(a - 0.5) * 10,
     as Gymnasium's step computes when its assertion is off (python -O)."""
-    ours, theirs = speed_up(gym.make_vec("CartPole-v1", num_envs=16)), gym.make_vec("CartPole-v1", num_envs=16)
+    ours, theirs = make_vector_env("CartPole-v1", 16), gym.make_vec("CartPole-v1", num_envs=16)
     theirs.action_space.contains = lambda action: True  # Gymnasium's arithmetic without its assertion
     ours.reset(seed=5)
     theirs.reset(seed=5)
@@ -77,7 +84,7 @@ def test_any_integer_action_pushes_as_gymnasiums_arithmetic_does():
 
 
 def test_an_action_of_another_shape_takes_gymnasiums_step():
-    env = speed_up(gym.make_vec("CartPole-v1", num_envs=3))
+    env = make_vector_env("CartPole-v1", 3)
     env.reset(seed=0)
     with pytest.raises(AssertionError):
         env.step(np.array([[0], [1], [1]]))  # (3, 1): Gymnasium's own check refuses it
