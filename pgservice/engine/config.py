@@ -1,13 +1,23 @@
-"""One typed, validated training config with SPEC.md's defaults, loadable from YAML."""
+"""One typed, validated training config with SPEC.md's defaults: TrainConfig and build_config.
+
+What a config file holds, and which of its fields training uses, is engine/config_files.py's;
+the YAML itself is read by pgservice/safe_yaml.py, and ConfigError is pgservice/errors.py's.
+"""
 
 from __future__ import annotations
 
-import reprlib
-from pathlib import Path
 from typing import Annotated, Any, Literal, get_args
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from pgservice.engine.config_files import SPACE_FILE_KEYS, train_values_from_file  # noqa: F401 - re-exported
+from pgservice.engine.presets import preset_values
+from pgservice.errors import ConfigError, one_line, short_repr  # noqa: F401 - one_line re-exported
+from pgservice.safe_yaml import load_yaml, section  # noqa: F401 - re-exported
+
+# The re-exported names are still imported from here by the cli, orchestration, tracking and
+# reporting, where they were before the ground floor (pgservice/errors.py, safe_yaml.py) and
+# config_files.py held them.
 
 Algo = Literal["reinforce", "actor-critic"]
 ALGOS: tuple[str, ...] = get_args(Algo)
@@ -33,15 +43,6 @@ def describe_values(values: dict[str, Any]) -> str:
     return " ".join(f"{FIELD_LETTERS.get(k, k)}={v}" for k, v in values.items())
 
 
-class ConfigError(ValueError):
-    """A config that cannot be used; the message is one line naming the problem."""
-
-
-def one_line(err: BaseException, limit: int = 300) -> str:
-    """An exception's text on one line (whitespace collapsed, cut at limit), or its type."""
-    return " ".join(str(err).split())[:limit] or type(err).__name__
-
-
 SEED_MAX = 2**32 - 1  # every repetition's seed fits 32 bits (numpy, torch and Optuna take it)
 INT_MAX = 2**53  # every integer field: exact as a float64 (MLflow's metrics), safe in numpy's int64 arithmetic
 THRESHOLD_MIN = 1e-6  # |validation_threshold|: k scales by 1/|t| (SPEC.md), which must stay finite
@@ -63,7 +64,8 @@ class TrainConfig(BaseModel):
     update_every: int | None = Field(None, ge=1, description="f: trajectories per update")
     depth: int | None = Field(None, ge=1, description="n: bootstrap depth (actor-critic)")
     anneal: float = Field(0.996, gt=0.0, le=1.0, description="epsilon: sigma <- eps*sigma per update")
-    lr_actor: float = Field(1e-3, ge=0.0, description="Adam learning rate of the actor (0: a control that never learns)")
+    lr_actor: float = Field(1e-3, ge=0.0,
+                            description="Adam learning rate of the actor (0: a control that never learns)")
     lr_critic: float = Field(1e-3, ge=0.0, description="Adam learning rate of the critic")
     hidden: tuple[Annotated[int, Field(ge=1)], ...] = Field(
         (64,), min_length=1, max_length=HIDDEN_LAYERS_MAX, description="hidden layer sizes (ReLU)")
@@ -110,14 +112,14 @@ class TrainConfig(BaseModel):
         env = data.get("env", "CartPole-v1")
         if not isinstance(algo, str) or not isinstance(env, str):
             return data  # a bad algo or env: its own error
-        from pgservice.engine.presets import preset_values
-
         filled = dict(data)
         for defaults in (preset_values(env, algo), SELECTED_SETS.get(algo, {})):
             for key, value in defaults.items():
                 if filled.get(key) is None:
                     filled[key] = value
         if filled.get("validation_threshold") is None:
+            # Imported only here: envs loads Gymnasium, which a config with its thresholds (and
+            # every command's start, which imports this module) need not pay for.
             from pgservice.engine.envs import reward_threshold
 
             threshold = reward_threshold(env)
@@ -190,18 +192,6 @@ def format_validation_error(err: ValidationError, source: str = "config") -> str
     return f"{source}: {loc}: {msg}{suffix}"
 
 
-_SHORT = reprlib.Repr()
-_SHORT.maxstring = _SHORT.maxother = 80
-_SHORT.maxlist = _SHORT.maxtuple = _SHORT.maxset = _SHORT.maxdict = 6
-_SHORT.maxlevel = 2
-_SHORT.maxlong = 40
-
-
-def short_repr(value: Any) -> str:
-    """A value for a one-line message: nested or long values cut (an input may be huge)."""
-    return _SHORT.repr(value)
-
-
 def build_config(values: dict[str, Any], source: str = "config") -> TrainConfig:
     """Validate values into a TrainConfig, raising ConfigError with a one-line message."""
     try:
@@ -210,146 +200,3 @@ def build_config(values: dict[str, Any], source: str = "config") -> TrainConfig:
         raise ConfigError(format_validation_error(err, source)) from None
     except TypeError as err:
         raise ConfigError(f"{source}: {err}") from None
-
-
-MAX_FILE_BYTES = 1 << 20  # a config file is a few hundred bytes; more is not a config
-MAX_FILE_VALUES = 100_000  # scalars, lists and mappings after aliases are expanded
-MAX_FILE_DEPTH = 32  # nesting of lists and mappings
-
-
-def load_yaml(path: Path, fields: set[str] | None = None) -> dict[str, Any]:
-    """Read a YAML mapping, raising ConfigError on a missing, unreadable, oversized, non-UTF-8
-    or malformed file, on one whose aliases expand past MAX_FILE_VALUES values or nest past
-    MAX_FILE_DEPTH (a YAML "billion laughs"), on a mapping key that is not a string, or (with
-    `fields`) on a top-level field outside that set."""
-    try:
-        with open(path, "rb") as fh:
-            raw = fh.read(MAX_FILE_BYTES + 1)
-    except OSError as err:
-        raise ConfigError(f"{path}: cannot read ({err.strerror or type(err).__name__})") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise ConfigError(f"{path}: larger than {MAX_FILE_BYTES // 1024} KiB: not a config file")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{raw[err.start]:02x} at offset {err.start})") from None
-    data = _parse_yaml(text, path)
-    if data is None:
-        return {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping of fields, got {type(data).__name__}")
-    _check_keys(data, path, "")
-    unknown = sorted(set(data) - fields) if fields is not None else []
-    if unknown:
-        raise ConfigError(f"{path}: unknown top-level field {unknown[0]!r}")
-    return data
-
-
-def _parse_yaml(text: str, path: Path) -> Any:
-    """yaml.safe_load, with the node graph checked before anything is built from it."""
-    loader = None
-    try:
-        loader = yaml.SafeLoader(text)  # the reader checks the characters here already
-        node = loader.get_single_node()
-        if node is None:
-            return None
-        _check_nodes(node, path)
-        return loader.construct_document(node)
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        where = f" at line {mark.line + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}: malformed YAML{where}") from None
-    except RecursionError:
-        raise ConfigError(f"{path}: nested deeper than {MAX_FILE_DEPTH} levels") from None
-    finally:
-        if loader is not None:
-            loader.dispose()
-
-
-def _check_nodes(root: yaml.Node, path: Path) -> None:
-    """Count the values the document expands to (an alias counts its whole target again) and
-    its depth, without building it; a recursive alias is refused."""
-    sizes: dict[int, tuple[int, int]] = {}  # id(node) -> (values, depth), each node counted once
-    open_nodes: set[int] = set()
-
-    def visit(node: yaml.Node, level: int) -> tuple[int, int]:
-        key = id(node)
-        if key in sizes:
-            return sizes[key]
-        if key in open_nodes:
-            raise ConfigError(f"{path}: a recursive alias (a value that contains itself)")
-        if level > MAX_FILE_DEPTH:
-            raise ConfigError(f"{path}: nested deeper than {MAX_FILE_DEPTH} levels")
-        if isinstance(node, yaml.ScalarNode):
-            children: list[yaml.Node] = []
-        elif isinstance(node, yaml.SequenceNode):
-            children = list(node.value)
-        else:
-            children = [part for pair in node.value for part in pair]
-        open_nodes.add(key)
-        count, depth = 1, 0
-        for child in children:
-            c, d = visit(child, level + 1)
-            count, depth = count + c, max(depth, d + 1)
-            if count > MAX_FILE_VALUES:
-                raise ConfigError(f"{path}: its aliases expand to more than {MAX_FILE_VALUES} values")
-        open_nodes.discard(key)
-        sizes[key] = (count, depth)
-        return count, depth
-
-    visit(root, 0)
-
-
-def _check_keys(data: Any, path: Path, where: str) -> None:
-    """Every mapping key in the file is a name (a string): `1: x` or `null: x` is not a field."""
-    if isinstance(data, dict):
-        for key, value in data.items():
-            if not isinstance(key, str):
-                inside = f" in {where}" if where else ""
-                raise ConfigError(f"{path}: key {short_repr(key)}{inside} is not a name ({type(key).__name__})")
-            _check_keys(value, path, f"{where}.{key}" if where else key)
-    elif isinstance(data, list):
-        for i, value in enumerate(data):
-            _check_keys(value, path, f"{where}[{i}]")
-
-
-def section(data: dict[str, Any], name: str, path: Path | str) -> dict[str, Any]:
-    """A mapping section of a file (`fixed`, `selected`, ...): absent or empty is {}."""
-    part = data.get(name)
-    if part is None:
-        return {}
-    if not isinstance(part, dict):
-        raise ConfigError(f"{path}: '{name}' must be a mapping (got {type(part).__name__})")
-    return part
-
-
-# The top-level fields of a tune_configs search-space file (orchestration/space.py reads `space`).
-SPACE_FILE_KEYS = frozenset({"algo", "fixed", "selected", "space", "search"})
-
-
-def train_values_from_file(path: Path, algo: str | None = None) -> dict[str, Any]:
-    """TrainConfig fields from a YAML file: a flat mapping of fields, a tune_configs file, or
-    an env preset (tune_configs/envs/<env>.yaml).
-
-    In a tune_configs file (it has `fixed`, `selected` or `space`), training uses `algo`,
-    then `fixed`, then `selected` (the report's chosen set); `space` is for sweeps. In a
-    preset, its `env` and `fixed`, then the section of `algo` (the --algo flag, else
-    reinforce): its `fixed` and `selected`.
-    """
-    data = load_yaml(path)
-    from pgservice.engine.presets import PRESET_KEYS
-
-    if "env" in data and PRESET_KEYS.issuperset(data) and PRESET_KEYS.intersection(data) - {"env", "fixed"}:
-        algo = algo or "reinforce"
-        part = section(data, algo, path)
-        return {"algo": algo, "env": data["env"], **section(data, "fixed", path), **section(part, "fixed", path),
-                **section(part, "selected", path)}
-    if not SPACE_FILE_KEYS.intersection(data) - {"algo"}:
-        return data
-    load_yaml(path, SPACE_FILE_KEYS)  # a tune_configs file: only its own top-level fields
-    values: dict[str, Any] = {}
-    if "algo" in data:
-        values["algo"] = data["algo"]
-    for name in ("fixed", "selected"):
-        values.update(section(data, name, path))
-    return values

@@ -22,7 +22,7 @@ import gymnasium as gym
 import numpy as np
 
 from pgservice.engine.cartpole import speed_up
-from pgservice.engine.config import ConfigError, short_repr
+from pgservice.errors import ConfigError, short_repr
 
 BACKENDS = ("auto", "gymnasium", "envpool")
 # Extras that provide an env's physics, by a word of its entry point.
@@ -185,8 +185,8 @@ def resolve_backend(env_id: str, backend: str, native: bool) -> str:
         return backend
     if backend == "envpool":
         if _envpool() is None:
-            raise ConfigError(f"env_backend: envpool is not installed (for {env_id}): pip install 'pgservice[envpool]', "
-                              "or use env_backend auto or gymnasium")
+            raise ConfigError(f"env_backend: envpool is not installed (for {env_id}): "
+                              "pip install 'pgservice[envpool]', or use env_backend auto or gymnasium")
         if ":" in env_id or env_id not in envpool_ids():
             raise ConfigError(f"env_backend: EnvPool has no {env_id}; use env_backend auto or gymnasium")
         return backend

@@ -27,6 +27,9 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
+from pgservice.errors import ConfigError
+from pgservice.safe_yaml import load_yaml, section
+
 CONFIGS_ENV = "PGSERVICE_CONFIGS"
 PRESET_KEYS = frozenset({"env", "fixed", "reinforce", "actor-critic"})
 ALGO_SECTION_KEYS = frozenset({"fixed", "selected", "space", "search"})
@@ -66,16 +69,12 @@ def preset_file(env_id: str) -> Path | None:
 
 @lru_cache(maxsize=64)
 def _load(path: str, mtime: float) -> dict[str, Any]:
-    from pgservice.engine.config import load_yaml, section
-
     data = load_yaml(Path(path), set(PRESET_KEYS))
     out: dict[str, Any] = {"env": data.get("env"), "fixed": dict(section(data, "fixed", path))}
     for algo in ("reinforce", "actor-critic"):
         part = section(data, algo, path)
         unknown = sorted(set(part) - ALGO_SECTION_KEYS)
         if unknown:
-            from pgservice.engine.config import ConfigError
-
             raise ConfigError(f"{path}: {algo}: unknown field {unknown[0]!r}")
         out[algo] = {k: dict(section(part, k, path)) if k != "search" else part[k] for k in part}
     return out

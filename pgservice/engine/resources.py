@@ -6,7 +6,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import SELECTED_SETS, ConfigError, TrainConfig, short_repr
+from pgservice.engine.config import SELECTED_SETS, TrainConfig
+from pgservice.errors import ConfigError, short_repr
 
 # -- what a config needs of the machine ---------------------------------------------------
 # The sizes of what the trainer holds at once, from engine/rollout.py and engine/trainer.py;

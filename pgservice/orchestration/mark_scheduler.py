@@ -1,12 +1,14 @@
-"""What a sweep's scheduler is shown, and where its state is kept (orchestration/schedulers.py).
+"""A sweep's Tune scheduler: what it is shown, and where its state is kept.
 
-`MarkScheduler` wraps Tune's scheduler and passes everything through, except that it shows
-the scheduler each trial's results at the episode marks only, each once: a trial's
-time-based checkpoint reports fall between marks (they would be judged at an odd episode
-count), and a trial restored from a checkpoint reports again the marks it had passed (the
-median stopping rule would count them twice). `SchedulerState` puts the scheduler's state
-into each of Tune's experiment snapshots, beside the trials' own, and brings it back when
-`--resume` restores the experiment, so the resumed sweep goes on with the decisions made.
+`make_scheduler` builds the scheduler that a sweep's options name (orchestration/schedulers.py
+checks them, without loading Ray). `MarkScheduler` wraps Tune's scheduler and passes
+everything through, except that it shows the scheduler each trial's results at the episode
+marks only, each once: a trial's time-based checkpoint reports fall between marks (they would
+be judged at an odd episode count), and a trial restored from a checkpoint reports again the
+marks it had passed (the median stopping rule would count them twice). `SchedulerState` puts
+the scheduler's state into each of Tune's experiment snapshots, beside the trials' own, and
+brings it back when `--resume` restores the experiment, so the resumed sweep goes on with the
+decisions made.
 """
 
 from __future__ import annotations
@@ -18,9 +20,9 @@ import pickle
 from ray import cloudpickle
 from ray.tune import Callback
 from ray.tune.experiment import Trial
-from ray.tune.schedulers import TrialScheduler
+from ray.tune.schedulers import ASHAScheduler, HyperBandScheduler, MedianStoppingRule, TrialScheduler
 
-from pgservice.orchestration.schedulers import AT_MARK
+from pgservice.orchestration.progress import AT_MARK, GRACE_UNITS, PROGRESS, TIME_ATTR
 
 _ACTIVE: list[MarkScheduler] = []  # the MarkScheduler Tune runs in this driver (set when Tune configures it)
 
@@ -106,6 +108,25 @@ class MarkScheduler(TrialScheduler):
             if t.trial_id in self.errored and t.status == "PENDING":
                 self.errored.discard(t.trial_id)
                 self.inner.on_trial_add(None, t)
+
+
+def make_scheduler(spec):
+    """The Tune scheduler of a sweep (SweepSpec), a MarkScheduler, or None for --scheduler none."""
+    name = getattr(spec, "scheduler", "none")
+    if name == "none":
+        return None
+    common = {"metric": PROGRESS, "mode": "max"}
+    if name == "asha":
+        inner = ASHAScheduler(time_attr=TIME_ATTR, max_t=spec.max_budget, grace_period=spec.grace_episodes,
+                              reduction_factor=spec.reduction_factor, brackets=1, **common)
+        return MarkScheduler(inner, TIME_ATTR)
+    if name == "median":
+        inner = MedianStoppingRule(time_attr=TIME_ATTR, grace_period=spec.grace_episodes,
+                                   min_samples_required=spec.min_samples, hard_stop=True, **common)
+        return MarkScheduler(inner, TIME_ATTR)
+    max_t = math.ceil(spec.max_budget / spec.grace_episodes)  # trials end by themselves before HyperBand's max_t
+    inner = HyperBandScheduler(time_attr=GRACE_UNITS, max_t=max_t, reduction_factor=spec.reduction_factor, **common)
+    return MarkScheduler(inner, GRACE_UNITS)
 
 
 class SchedulerState(Callback):

@@ -24,6 +24,12 @@ from typing import Any
 
 from pgservice.engine.lifecycle import State
 
+# The keys of an intermediate result that the schedulers read (orchestration/mark_scheduler.py).
+PROGRESS = "progress"  # the judged quantity, in every report
+TIME_ATTR = "episodes_trained"  # the time axis of asha and median
+GRACE_UNITS = "grace_units"  # hyperband's: episodes trained / grace episodes
+AT_MARK = "at_mark"  # a report at an episode mark (or the final one): the scheduler judges it
+
 # A set none of whose repetitions has a finite last-100 mean (numerical failures only).
 NO_PROGRESS = -1e5
 

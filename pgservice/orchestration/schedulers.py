@@ -7,8 +7,9 @@ with random and Optuna search alike. Each judges the trials' intermediate result
 `--report-episodes` (100) episodes, so trials are compared at equal training cost.
 
 - ASHA: rungs at grace * rf^k episodes (`--grace-episodes`, default 30% of the budget;
-  `--reduction-factor`, default 3) up to the budget; at each rung a trial below the (1 - 1/rf) quantile of the trials recorded
-  there so far stops. Its decisions depend on the order in which trials reach a rung.
+  `--reduction-factor`, default 3) up to the budget; at each rung a trial below the
+  (1 - 1/rf) quantile of the trials recorded there so far stops. Its decisions depend on
+  the order in which trials reach a rung.
 - median: from `--grace-episodes` on, a trial whose best progress is below the median of
   the other trials' mean progress (over the same span) stops, once `--min-samples` others
   have got that far (3). Trials that finished earlier (all repetitions validated) no longer
@@ -17,8 +18,9 @@ with random and Optuna search alike. Each judges the trials' intermediate result
   trials at its milestones (a paused trial continues from its checkpoint, which the trial
   takes at every multiple of the grace period) and its first bracket stops nothing.
 
-The scheduler sees only the results taken at the episode marks, each once, and keeps its
-state in Tune's experiment snapshots (orchestration/mark_scheduler.py).
+This module checks the options; orchestration/mark_scheduler.py builds the scheduler (with
+Ray), which sees only the results taken at the episode marks, each once, and keeps its state
+in Tune's experiment snapshots.
 """
 
 from __future__ import annotations
@@ -27,12 +29,9 @@ import math
 from typing import Any
 
 from pgservice.engine.config import ConfigError
+from pgservice.orchestration.progress import AT_MARK, GRACE_UNITS, PROGRESS, TIME_ATTR  # noqa: F401 - re-exported
 
 SCHEDULERS = ("none", "asha", "median", "hyperband")
-PROGRESS = "progress"  # the judged quantity, in every report
-TIME_ATTR = "episodes_trained"  # the time axis of asha and median
-GRACE_UNITS = "grace_units"  # hyperband's: episodes trained / grace episodes
-AT_MARK = "at_mark"  # a report at an episode mark (or the final one): the scheduler judges it
 DEFAULTS = {"reduction_factor": 3.0, "min_samples": 3}
 REPORT_EPISODES = 100  # the default cadence of intermediate results (at most the grace period)
 GRACE_FRACTION = 0.3  # the default grace period: this share of the budget (3000 of 10 000 episodes)
@@ -122,23 +121,9 @@ def may_stop_between(spec, before: int, now: int) -> bool:
 
 
 def make_scheduler(spec):
-    """The Tune scheduler of a sweep (SweepSpec), a MarkScheduler, or None for --scheduler none."""
-    from ray.tune.schedulers import ASHAScheduler, HyperBandScheduler, MedianStoppingRule
+    """The Tune scheduler of a sweep: orchestration/mark_scheduler.py's make_scheduler, which
+    sweep.py imports from here. Imported when called: it loads Ray, which the flag checks
+    above (run before a sweep starts) need not pay for."""
+    from pgservice.orchestration.mark_scheduler import make_scheduler
 
-    from pgservice.orchestration.mark_scheduler import MarkScheduler
-
-    name = getattr(spec, "scheduler", "none")
-    if name == "none":
-        return None
-    common = {"metric": PROGRESS, "mode": "max"}
-    if name == "asha":
-        inner = ASHAScheduler(time_attr=TIME_ATTR, max_t=spec.max_budget, grace_period=spec.grace_episodes,
-                              reduction_factor=spec.reduction_factor, brackets=1, **common)
-        return MarkScheduler(inner, TIME_ATTR)
-    if name == "median":
-        inner = MedianStoppingRule(time_attr=TIME_ATTR, grace_period=spec.grace_episodes,
-                                   min_samples_required=spec.min_samples, hard_stop=True, **common)
-        return MarkScheduler(inner, TIME_ATTR)
-    max_t = math.ceil(spec.max_budget / spec.grace_episodes)  # trials end by themselves before HyperBand's max_t
-    inner = HyperBandScheduler(time_attr=GRACE_UNITS, max_t=max_t, reduction_factor=spec.reduction_factor, **common)
-    return MarkScheduler(inner, GRACE_UNITS)
+    return make_scheduler(spec)

@@ -6,12 +6,13 @@ import numpy as np
 import pytest
 import torch
 
-from pgservice.engine.config import ConfigError, build_config
+from pgservice.engine.config import build_config
 from pgservice.engine.distributions import Categorical, DiagonalGaussian, distribution_for
 from pgservice.engine.envs import VectorEnvPool, describe_env
 from pgservice.engine.learner import Learner
 from pgservice.engine.policy import BatchedMLP
 from pgservice.engine.rollout import play
+from pgservice.errors import ConfigError
 
 
 class ConstantPolicy:

@@ -5,7 +5,8 @@ from pathlib import Path
 
 import yaml
 
-from pgservice.engine.config import build_config, train_values_from_file
+from pgservice.engine.config import build_config
+from pgservice.engine.config_files import train_values_from_file
 
 ROOT = Path(__file__).resolve().parents[2] / "tune_configs"
 

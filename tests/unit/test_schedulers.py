@@ -6,9 +6,10 @@ from __future__ import annotations
 
 import pytest
 
-from pgservice.engine.config import ConfigError, build_config
+from pgservice.engine.config import build_config
 from pgservice.engine.lifecycle import Lifecycle, State
 from pgservice.engine.trainer import Trainer, protocol_of
+from pgservice.errors import ConfigError
 from pgservice.orchestration.progress import episodes_trained, progress, standing_rows
 from pgservice.orchestration.schedulers import scheduler_fields
 
