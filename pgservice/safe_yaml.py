@@ -1,9 +1,9 @@
 """YAML config files read safely: size, encoding, alias expansion and nesting bounded before a
 value is built, every key a name.
 
-On the ground floor beside pgservice/errors.py (whose ConfigError it raises): the engine's
-config and presets, the search spaces and the studies read their files through it without
-importing one another.
+On the ground floor, beside pgservice/errors.py (whose ConfigError it raises): `--config`
+files and the env presets (engine/), search-space and ablation files (orchestration/) are all
+read through it, and none of them has to import another to reach the loader.
 """
 
 from __future__ import annotations
