@@ -28,7 +28,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any, NamedTuple
 
-from pgservice.engine.config import one_line
+from pgservice.errors import one_line
 
 log = logging.getLogger("pgservice.ray_internals")
 
