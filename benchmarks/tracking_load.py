@@ -319,7 +319,7 @@ def read_stream(path: Path) -> list[tuple[float, object]]:
     """A recording's (seconds, op) pairs, the writer's markers left out. Read with this
     checkout's pgservice (the ops' classes): a base's recording needs ops it still has."""
     try:
-        from pgservice.tracking.writer import read_recording
+        from pgservice.tracking.writer_instruments import read_recording
     except ImportError:
         read_recording = None
     if read_recording is not None:

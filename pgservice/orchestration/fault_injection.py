@@ -65,7 +65,7 @@ class FaultInjector:
             return
         if fault.action == "kill-upload":
             if writer is not None:
-                from pgservice.tracking.ops import CutNextUpload
+                from pgservice.tracking.artifact_ops import CutNextUpload
 
                 writer.send(CutNextUpload())
             self.fault = None

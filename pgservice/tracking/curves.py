@@ -232,7 +232,8 @@ def _read_file(client: Any, run_id: str, path: str, tmp: str, span: tuple[int, i
     try:
         table = pq.read_table(local, schema=_schema())
     except Exception as err:  # noqa: BLE001 - pyarrow's ArrowInvalid, OSError on a cut file
-        raise CurveError(f"run {run_id}: its curve file {path} is damaged or truncated ({type(err).__name__})") from None
+        raise CurveError(f"run {run_id}: its curve file {path} is damaged or truncated "
+                         f"({type(err).__name__})") from None
     if span is not None:
         start, end = span
         episodes = table.column("episode").to_numpy()

@@ -1,11 +1,12 @@
-"""The writes a tracking writer makes, one small dataclass each, and the run store they act on.
+"""The writes a tracking writer makes on runs, tags and metrics, one small dataclass each.
 
 A reporter builds ops in the trainer's process; the writer process applies them, in order,
-to a `RunStore` (an MLflow client plus the key -> run id map). Runs are named by keys
-("set", "rep0", ...) the reporter chooses. Every op is safe to apply again after a failure
-that left it half done (see tracking/retry.py): metrics are re-sent with their original
-timestamps (MLflow drops exact duplicates), tags and artifacts overwrite, and a run is
-created once (a token tag is looked up before creating it again).
+to a `RunStore` (tracking/run_store.py: an MLflow client plus the key -> run id map). Runs
+are named by keys ("set", "rep0", ...) the reporter chooses. Every op is safe to apply again
+after a failure that left it half done (see tracking/retry.py): metrics are re-sent with
+their original timestamps (MLflow drops exact duplicates), tags and artifacts overwrite, and
+a run is created once (a token tag is looked up before creating it again). The ops that
+upload files (series, JSON, figures, models) are in tracking/artifact_ops.py.
 """
 
 from __future__ import annotations
@@ -13,133 +14,13 @@ from __future__ import annotations
 import sys
 import uuid
 from abc import ABC, abstractmethod
-from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from dataclasses import dataclass
+from typing import ClassVar
 
 from pgservice.engine.config import one_line
-from pgservice.tracking.schema import Tag
-
-METRIC_BATCH = 1000  # MLflow's log_batch limit on metrics per call
-PARAM_BATCH = 100  # and on params
-TAG_BATCH = 100  # and on tags (and 1000 entities in all)
-# A run's deferred writes (RunStore.defer) wait at most this long for a write to go with.
-DEFER_SECONDS = 30.0
-
-# One metric point as the reporter builds it: (name, value, timestamp ms, step).
-MetricPoint = tuple[str, float, int, int]
-
-
-class RunStore:
-    """What the ops write through: one MLflow client and the state the run keys need."""
-
-    def __init__(self, tracking_uri: str) -> None:
-        from mlflow import MlflowClient
-
-        self.uri = tracking_uri
-        self.client = MlflowClient(tracking_uri)
-        self.runs: dict[str, str] = {}  # key -> run id
-        self.adopted_tags: dict[str, dict[str, str]] = {}  # key -> the pgservice./model_uri. tags
-        self.latest_steps: dict[str, dict[str, int]] = {}  # adopted key -> metric -> latest step
-        self.experiments: dict[str, str] = {}
-        self.retrying = False  # the op being applied was tried before (CreateRun looks for its token)
-        self.recheck: dict[str, tuple[str, str]] = {}  # key -> (experiment id, token) created on a retry
-        # run id -> (experiment id, params), as created or adopted: what a model logged for it carries
-        self.known: dict[str, tuple[str, dict[str, str]]] = {}
-        # Per run id: params, tags and metrics (MLflow entities) that go with the run's next
-        # log_batch, and when the first of them was deferred (see defer()).
-        self.deferred: dict[str, dict[str, Any]] = {}
-        self._curves: Any = None
-
-    @property
-    def curves(self):
-        """The runs' per-episode series (tracking/curves.py), through this store's client."""
-        if self._curves is None:
-            from pgservice.tracking.curves import CurveStore
-
-            self._curves = CurveStore(self.client, self.defer)
-        return self._curves
-
-    def defer(self, run_id: str, *, params: dict[str, str] | None = None, tags: dict[str, str] | None = None,
-              metrics: list | None = None) -> None:
-        """Writes that need not be a request of their own: they go with the run's next
-        log_batch (its metrics or tags), or before the run ends, before the writer answers a
-        barrier or stops, and after DEFER_SECONDS at the latest (flush). The tracking server
-        pays ~10 ms of CPU a request whatever it holds: a run's params, a curve's manifest
-        and a model's URI and metrics each cost one otherwise."""
-        import time
-
-        held = self.deferred.setdefault(run_id, {"params": {}, "tags": {}, "metrics": [], "since": time.monotonic()})
-        held["params"].update(params or {})
-        held["tags"].update(tags or {})
-        held["metrics"].extend(metrics or [])
-
-    def write(self, run_id: str, metrics: list | None = None, tags: dict[str, str] | None = None) -> None:
-        """One log_batch (or as few as MLflow's limits allow) of these metrics (entities) and
-        tags with what is deferred for the run; the deferred writes are done once it returns.
-        Split, the tags go with the last requests: a tag may claim the points before it (the
-        set's committed update), so none is written before the run's points are."""
-        from mlflow.entities import Param, RunTag
-
-        held = self.deferred.get(run_id)
-        params = dict(held["params"]) if held else {}
-        all_tags = {**(held["tags"] if held else {}), **(tags or {})}
-        items = (held["metrics"] if held else []) + list(metrics or [])
-        p = [Param(k, v) for k, v in params.items()]
-        t = [RunTag(k, v) for k, v in all_tags.items()]
-        while p or t or items:
-            bp, p = p[:PARAM_BATCH], p[PARAM_BATCH:]
-            bm, items = items[:METRIC_BATCH - len(bp)], items[METRIC_BATCH - len(bp):]
-            bt = []
-            if not p and not items:  # the run's last points are in this request: its tags may join them
-                room = min(TAG_BATCH, METRIC_BATCH - len(bp) - len(bm))
-                bt, t = t[:room], t[room:]
-            self.client.log_batch(run_id, metrics=bm, params=bp, tags=bt)
-        self.deferred.pop(run_id, None)
-
-    def flush(self, run_id: str | None = None, older_than: float | None = None) -> None:
-        """Write what is deferred: for one run, for all, or for those waiting longer than older_than s."""
-        import time
-
-        now = time.monotonic()
-        for rid in [run_id] if run_id is not None else list(self.deferred):
-            held = self.deferred.get(rid)
-            if held is not None and (older_than is None or now - held["since"] >= older_than):
-                self.write(rid)
-
-    def log_metrics(self, parts: list[tuple[str, list[MetricPoint], dict[str, str] | None]]) -> None:
-        """Metric points (and tags) into runs ((run id, points, tags), in order), by MLflow's
-        log_batch: one request a run (and 1000 entities), with what is deferred for the run.
-
-        The parts of one run are joined: a merged write holds a trial run's `progress` point
-        of each report since the last write, each a part of its own, and the server pays
-        ~10 ms of CPU a request however few points it carries. A tag may claim what came
-        before it (the set's committed update: every run's points up to there), so a part
-        with tags ends a group: what came before it is written first, its own run last, and
-        nothing after it is written before it. Points alone claim nothing: within a group,
-        runs go in the order they first appear."""
-        from mlflow.entities import Metric
-
-        group: dict[str, tuple[list, dict[str, str]]] = {}
-        for run_id, points, tags in parts:
-            metrics, all_tags = group.setdefault(run_id, ([], {}))
-            metrics.extend(Metric(k, v, ts, step) for k, v, ts, step in points)
-            if tags:
-                all_tags.update(tags)
-                group[run_id] = group.pop(run_id)  # the tagged run last
-                self._write_group(group)
-                group = {}
-        self._write_group(group)
-
-    def _write_group(self, group: dict[str, tuple[list, dict[str, str]]]) -> None:
-        for run_id, (metrics, tags) in group.items():
-            self.write(run_id, metrics=metrics, tags=tags or None)
-
-    def experiment_id(self, name: str) -> str:
-        if name not in self.experiments:
-            from pgservice.tracking.store import ensure_experiment
-
-            self.experiments[name] = ensure_experiment(self.uri, name)
-        return self.experiments[name]
+from pgservice.tracking.errors import transient
+from pgservice.tracking.run_store import RunStore
+from pgservice.tracking.schema import MetricPoint, Tag
 
 
 @dataclass
@@ -292,37 +173,6 @@ def merge_metrics(ops: list[Op]) -> list[Op]:
 
 
 @dataclass
-class LogCurve(Op):
-    """A repetition's episodes [start, start + n) into its series (tracking/curves.py): a
-    chunk, or with final the whole series as one file; the manifest tag after the upload."""
-
-    label: ClassVar[str] = "curve"
-    key: str
-    start: int
-    columns: dict[str, Any] = field(repr=False)  # returns, lengths, updates, sigmas: equal-length lists
-    final: bool = False
-
-    def apply(self, store: RunStore) -> None:
-        from pgservice.tracking.curves import episodes_table
-
-        c = self.columns
-        table = episodes_table(self.start, c["returns"], c["lengths"], c["updates"], c["sigmas"])
-        store.curves.append(store.runs[self.key], self.start, table, self.final)
-
-
-@dataclass
-class TruncateCurve(Op):
-    """An adopted repetition's series cut back to the episodes its trial's checkpoint holds."""
-
-    label: ClassVar[str] = "curve"
-    key: str
-    episodes: int
-
-    def apply(self, store: RunStore) -> None:
-        store.curves.truncate(store.runs[self.key], self.episodes)
-
-
-@dataclass
 class Flush(Op):
     """Write what is deferred (RunStore.defer): every run's, or what waited older_than s."""
 
@@ -331,17 +181,6 @@ class Flush(Op):
 
     def apply(self, store: RunStore) -> None:
         store.flush(older_than=self.older_than)
-
-
-@dataclass
-class CutNextUpload(Op):
-    """The reliability tests' `kill-upload` fault (orchestration/fault_injection.py): the
-    writer's next curve chunk is uploaded half, then the trial's process and the writer die."""
-
-    label: ClassVar[str] = "fault"
-
-    def apply(self, store: RunStore) -> None:
-        store.curves.cut_next_upload = True
 
 
 @dataclass
@@ -354,80 +193,6 @@ class SetTags(Op):
 
     def apply(self, store: RunStore) -> None:
         store.write(store.runs[self.key], tags=self.tags)
-
-
-@dataclass
-class LogDict(Op):
-    """A JSON artifact (a validation's returns)."""
-
-    label: ClassVar[str] = "dict"
-    key: str
-    data: dict[str, Any]
-    path: str
-
-    def apply(self, store: RunStore) -> None:
-        store.client.log_dict(store.runs[self.key], self.data, self.path)
-
-
-@dataclass
-class LogHistogram(Op):
-    """A validation's histogram: on the report's env (threshold None) of the returns of
-    episodes that ended before the time limit, elsewhere of every return, threshold marked."""
-
-    label: ClassVar[str] = "hist"
-    key: str
-    returns: Any  # np.ndarray
-    truncated: Any  # np.ndarray of bool
-    title: str
-    path: str
-    threshold: float | None = None
-
-    def apply(self, store: RunStore) -> None:
-        from pgservice.tracking.artifacts import non_limit_histogram, return_histogram
-
-        fig = (non_limit_histogram(self.returns, self.truncated, self.title) if self.threshold is None
-               else return_histogram(self.returns, self.threshold, self.title))
-        store.client.log_figure(store.runs[self.key], fig, self.path)
-
-
-@dataclass
-class WarmUp(Op):
-    """Load and run once what logging models (and figures) needs, while the writer is idle.
-
-    A writer process's first model costs ~2 s more than the next ones (torch.export's and
-    MLflow's imports and first uses), paid when a repetition ends unless done before. Sent
-    once per writer, after the runs are created; writes nothing to the store, never fails.
-    """
-
-    label: ClassVar[str] = "warm-up"
-    models: bool = True
-    architectures: list | None = None  # (layer sizes, softmax) of the models to come
-
-    def apply(self, store: RunStore) -> None:
-        from pgservice.tracking.artifacts import warm_up
-
-        warm_up(self.models, self.architectures)
-
-
-@dataclass
-class LogModel(Op):
-    """An MLP (as [W, b] tensors) exported and logged as an MLflow pytorch model; its URI tagged."""
-
-    label: ClassVar[str] = "model"
-    key: str
-    name: str
-    tensors: list = field(repr=False)
-    softmax: bool = False
-    metrics: dict[str, float] = field(default_factory=dict)  # the logged model's own metrics
-
-    def apply(self, store: RunStore) -> None:
-        from pgservice.tracking.artifacts import log_torch_model
-
-        run_id = store.runs[self.key]
-        uri, metrics = log_torch_model(store.uri, run_id, self.name, self.tensors, self.softmax, self.metrics,
-                                       store.known.get(run_id))
-        # The URI tag and the model's metrics go with the run's next write (its end at the latest).
-        store.defer(run_id, tags={Tag.model_uri(self.name): uri}, metrics=metrics)
 
 
 @dataclass
@@ -452,8 +217,6 @@ def _drop_duplicates(store: RunStore, key: str, exp_id: str, token: str) -> None
     Such a run is a creation request that timed out on the client but was committed by
     the server after the retry had looked for it: empty, never written to by pgservice.
     """
-    from pgservice.tracking.retry import transient
-
     ours = store.runs[key]
     client = store.client
     try:

@@ -1,7 +1,7 @@
 """Applying tracking ops through outages: transient failures retried in order, within one window.
 
-A write that fails for a transient reason (connection refused or reset, timeout, HTTP
-429/5xx, a locked sqlite database) is retried with backoff, in order, for up to
+A write that fails for a transient reason (tracking/errors.py: connection refused or reset,
+timeout, HTTP 429/5xx, a locked sqlite database) is retried with backoff, in order, for up to
 `retry_seconds` (default 300, PGSERVICE_TRACKING_RETRY_SECONDS); the ops behind it wait, so
 an MLflow server that restarts within the window loses nothing. The window is one per
 outage: it starts at the first failure and ends at the next success, whichever op that is,
@@ -19,33 +19,16 @@ import time
 import traceback
 
 from pgservice.engine.config import one_line
-from pgservice.tracking.ops import EndRun, NameRun, Op, RunStore
+from pgservice.tracking.errors import transient
+from pgservice.tracking.ops import EndRun, NameRun, Op
+from pgservice.tracking.run_store import RunStore
 
 RETRY_SECONDS = 300.0
-
-# MLflow error codes of a server that is down, restarting or overloaded (a connection error
-# arrives as INTERNAL_ERROR from MLflow's HTTP client); anything else is permanent.
-TRANSIENT_CODES = frozenset({"INTERNAL_ERROR", "TEMPORARILY_UNAVAILABLE", "REQUEST_LIMIT_EXCEEDED",
-                             "DEADLINE_EXCEEDED", "ABORTED", "RESOURCE_EXHAUSTED"})
 
 
 def default_retry_seconds() -> float:
     value = os.environ.get("PGSERVICE_TRACKING_RETRY_SECONDS")
     return float(value) if value else RETRY_SECONDS
-
-
-def transient(err: BaseException) -> bool:
-    """Would the same write succeed later (server down or busy), as opposed to never?"""
-    from mlflow.exceptions import MlflowException
-
-    if isinstance(err, MlflowException):
-        return err.error_code in TRANSIENT_CODES
-    import requests
-    import sqlalchemy.exc
-
-    # Not every OSError: a local PermissionError or a missing directory will not heal.
-    return isinstance(err, (ConnectionError, TimeoutError, requests.ConnectionError, requests.Timeout,
-                            sqlalchemy.exc.OperationalError))
 
 
 class RetryingApplier:

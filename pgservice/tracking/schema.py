@@ -125,6 +125,10 @@ class Metric:
     TRAIN_RETURN = "train_return"
 
 
+# One metric point as the reporter builds it and the ops carry it: (name, value, timestamp ms, step).
+MetricPoint = tuple[str, float, int, int]
+
+
 class Artifact:
     """Artifact paths inside a run."""
 

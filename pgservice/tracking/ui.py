@@ -117,8 +117,8 @@ def start_ui(tracking_uri: str, host: str = DEFAULT_HOST, port: int = DEFAULT_PO
     url = f"http://{host}:{port}"
     while time.monotonic() < deadline:
         if proc.poll() is not None:
-            raise ConfigError(f"--tracking-uri: mlflow server on {tracking_uri} exited at start (code {proc.returncode})"
-                              + (f"; see {log}" if log else ""))
+            raise ConfigError(f"--tracking-uri: mlflow server on {tracking_uri} exited at start "
+                              f"(code {proc.returncode})" + (f"; see {log}" if log else ""))
         try:
             if requests.get(f"{url}/health", timeout=2).status_code == 200:
                 return proc

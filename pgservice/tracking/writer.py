@@ -22,8 +22,10 @@ import queue
 import time
 from dataclasses import dataclass, field
 
-from pgservice.tracking.ops import DEFER_SECONDS, MERGE_POINTS, METRIC_OPS, Flush, Op, RunStore, SetTags, merge_metrics
+from pgservice.tracking.ops import MERGE_POINTS, METRIC_OPS, Flush, Op, SetTags, merge_metrics
 from pgservice.tracking.retry import RetryingApplier, default_retry_seconds
+from pgservice.tracking.run_store import DEFER_SECONDS, RunStore
+from pgservice.tracking.writer_instruments import Recorder, profiled
 
 
 class TrackingError(RuntimeError):
@@ -193,41 +195,12 @@ CLIENT_ENV = {
 }
 
 # A directory: each writer process writes its cProfile stats there when it ends
-# (benchmarks/profile_e2e.py writer); unset, nothing is profiled.
+# (tracking/writer_instruments.py; benchmarks/profile_e2e.py writer); unset, nothing is profiled.
 PROFILE_ENV = "PGSERVICE_WRITER_PROFILE"
 # A directory: each writer process records every message it takes from its queue there, as
 # pickled (seconds since the writer started, message) pairs in `writer-<pid>.pickle`, so a
 # load test can replay a real trial's write stream without training (benchmarks/tracking_load.py).
 RECORD_ENV = "PGSERVICE_WRITER_RECORD"
-
-
-class _Recorder:
-    """Appends (seconds since start, message) pickles to a file; flushed per message."""
-
-    def __init__(self, directory: str) -> None:
-        import pickle
-
-        os.makedirs(directory, exist_ok=True)
-        self._dump = pickle.dump
-        self._file = open(os.path.join(directory, f"writer-{os.getpid()}.pickle"), "ab")
-        self._start = time.monotonic()
-
-    def __call__(self, message: object) -> None:
-        self._dump((time.monotonic() - self._start, message), self._file)
-        self._file.flush()
-
-
-def read_recording(path: str) -> list[tuple[float, object]]:
-    """A recorded write stream: the (seconds since the writer started, message) pairs in order."""
-    import pickle
-
-    out = []
-    with open(path, "rb") as f:
-        while True:
-            try:
-                out.append(pickle.load(f))
-            except EOFError:
-                return out
 
 
 def _merge_waiting(first: Op, inbox, record=None) -> tuple[list[Op], object]:
@@ -264,25 +237,7 @@ def _writer_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_second
     profile_dir = os.environ.get(PROFILE_ENV)
     if not profile_dir:
         return _apply_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds)
-    import cProfile
-
-    profiler = cProfile.Profile(time.process_time)  # CPU seconds: what the writer takes from trainers
-    path = os.path.join(profile_dir, f"writer-{os.getpid()}.prof")
-    last = [time.monotonic()]
-
-    def dump() -> None:
-        # Also every 10 s: a sweep's worker (and its writer) may be killed, not stopped.
-        if time.monotonic() - last[0] >= 10.0:
-            profiler.dump_stats(path)  # (it disables the profiler)
-            profiler.enable()
-            last[0] = time.monotonic()
-
-    profiler.enable()
-    try:
-        return _apply_loop(tracking_uri, inbox, outbox, parent_pid, retry_seconds, dump)
-    finally:
-        profiler.disable()
-        profiler.dump_stats(path)
+    return profiled(profile_dir, _apply_loop, tracking_uri, inbox, outbox, parent_pid, retry_seconds)
 
 
 def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds: float, tick=None) -> None:
@@ -293,7 +248,7 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
         os.environ.setdefault(name, value)
     applier = RetryingApplier(RunStore(tracking_uri), retry_seconds, parent_pid)
     store = applier.store
-    record = _Recorder(os.environ[RECORD_ENV]) if os.environ.get(RECORD_ENV) else None
+    record = Recorder(os.environ[RECORD_ENV]) if os.environ.get(RECORD_ENV) else None
     held = None  # a message read ahead while merging metrics, applied next
     checked = time.monotonic()
     while True:

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import pytest
 
-from pgservice.tracking.ops import CreateRun, EndRun, LogMetrics, RunStore, SetTags
+from pgservice.tracking.ops import CreateRun, EndRun, LogMetrics, SetTags
+from pgservice.tracking.run_store import RunStore
 from pgservice.tracking.writer import TrackingWriter
 
 PARAMS = {f"p{i}": str(i) for i in range(60)}

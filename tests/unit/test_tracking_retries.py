@@ -10,9 +10,11 @@ import pytest
 from mlflow.exceptions import MlflowException, RestException
 
 from pgservice.engine.config import build_config
-from pgservice.tracking.ops import METRIC_OPS, CreateRun, EndRun, RunStore, SetTags
+from pgservice.tracking.errors import transient
+from pgservice.tracking.ops import METRIC_OPS, CreateRun, EndRun, SetTags
 from pgservice.tracking.reporter import MlflowReporter
-from pgservice.tracking.retry import RetryingApplier, transient
+from pgservice.tracking.retry import RetryingApplier
+from pgservice.tracking.run_store import RunStore
 from pgservice.tracking.schema import Tag
 
 DUPLICATE_TAG, TOKEN_TAG = Tag.DUPLICATE_OF, Tag.CREATE_TOKEN
