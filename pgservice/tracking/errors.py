@@ -2,7 +2,8 @@
 
 The retry loop (tracking/retry.py) waits out the first kind and records the second; an op's own
 clean-up (EndRun's search for a duplicate run, tracking/ops.py) asks the same question. Both
-read it here, a module that imports nothing of pgservice, so neither imports the other.
+read the answer here, in a module that imports nothing of pgservice: the ops need not import
+the retry loop that applies them (which imports the ops).
 """
 
 from __future__ import annotations

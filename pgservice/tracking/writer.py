@@ -2,8 +2,8 @@
 
 MLflow's client is slow for the trainer (importing it costs ~4.7 s here, and the sqlite
 store spends ~0.1 ms of Python per metric, holding the GIL), so the trainer only puts small
-ops (tracking/ops.py) on a queue and a separate process applies them, on another core,
-through outages (tracking/retry.py).
+ops (tracking/ops.py, tracking/artifact_ops.py) on a queue and a separate process applies
+them to a RunStore (tracking/run_store.py), on another core, through outages (tracking/retry.py).
 
 `barrier()` waits until everything sent before it is written (used before a checkpoint)
 and returns the key -> run id map, as `close()` does; `ask()` puts a barrier in the queue
