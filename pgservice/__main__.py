@@ -1,5 +1,5 @@
 """`python -m pgservice` is the `pgservice` command."""
 
-from pgservice.cli import run
+from pgservice.cli.entry import run
 
 run()

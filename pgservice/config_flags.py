@@ -1,15 +1,21 @@
-"""The `train` command's config flags, derived from TrainConfig's fields: one flag per field, its
-type, default and help text taken from the field, so a field added to the config is a flag.
+"""Flags derived from fields: `train`'s from TrainConfig's, `tune`'s from SweepSpec's. One flag
+per field, its type, default and help text taken from the field, so a field added to the
+config (or to the spec, with a help text) is a flag.
 
-    @app.command()
     @with_config_flags
     def train(output: ..., **values): ...        # values: field -> given value or None
 
-A flag left out is None: the YAML file's value, else the field's default, applies.
+    @with_spec_flags(SweepSpec)
+    def tune(space: ..., **settings): ...        # settings: field -> given value (or None)
+
+A config flag left out is None: the YAML file's value, else the field's default, applies. A
+spec flag left out is the field's default, or None where the field has none (the command
+fills it in) or its metadata says `kept` (a resumed sweep keeps its own value).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import types
 import typing
@@ -83,14 +89,43 @@ def config_parameters() -> list[inspect.Parameter]:
     return params
 
 
-def with_config_flags(command: Callable[..., Any]) -> Callable[..., Any]:
-    """Give a command taking **values one option per TrainConfig field (after its own options)."""
+def spec_parameters(spec: type) -> list[inspect.Parameter]:
+    """One option per field of the dataclass spec whose metadata holds a help text (and its
+    low, envvar, kept and flag_type: orchestration/spec.py's `flag`)."""
+    hints = typing.get_type_hints(spec)
+    params = []
+    for info in dataclasses.fields(spec):
+        meta = info.metadata
+        if "help" not in meta:
+            continue
+        kind = meta.get("flag_type") or _flag_type(hints[info.name])
+        default = None if info.default is dataclasses.MISSING or meta.get("kept") else info.default
+        flag = flag_name(info.name)
+        decls = [f"{flag}/--no-{flag[2:]}"] if kind is bool else [flag]
+        option = typer.Option(default, *decls, help=meta["help"], envvar=meta.get("envvar"))
+        params.append(inspect.Parameter(info.name, inspect.Parameter.KEYWORD_ONLY, default=option,
+                                        annotation=Optional[kind] if default is None else kind))
+    return params
+
+
+def _with_parameters(command: Callable[..., Any], derived: list[inspect.Parameter]) -> Callable[..., Any]:
+    """command, which takes **values, with the derived options (listed before its own)."""
     own = [p for p in inspect.signature(command).parameters.values() if p.kind is not inspect.Parameter.VAR_KEYWORD]
     hints = typing.get_type_hints(command)
     own = [p.replace(annotation=hints.get(p.name, p.annotation), kind=inspect.Parameter.KEYWORD_ONLY) for p in own]
-    command.__signature__ = inspect.Signature([*config_parameters(), *own])
+    command.__signature__ = inspect.Signature([*derived, *own])
     command.__annotations__ = {}
     return command
+
+
+def with_config_flags(command: Callable[..., Any]) -> Callable[..., Any]:
+    """Give a command taking **values one option per TrainConfig field."""
+    return _with_parameters(command, config_parameters())
+
+
+def with_spec_flags(spec: type) -> Callable[[Callable[..., Any]], Callable[..., Any]]:
+    """Give a command taking **settings one option per flag field of the dataclass spec (spec_parameters)."""
+    return lambda command: _with_parameters(command, spec_parameters(spec))
 
 
 def config_values(values: dict[str, Any]) -> dict[str, Any]:

@@ -18,15 +18,6 @@ def quiet(verbose: bool) -> None:
     os.environ.setdefault("MLFLOW_SUPPRESS_PRINTING_URL_TO_STDOUT", "true")
 
 
-def resume_command(spec) -> str:
-    """The command that continues this sweep (--storage only where it is not the default)."""
-    from pgservice.tracking.store import embedded_root
-
-    default = str((embedded_root().parent / "tune_results").resolve())
-    storage = "" if os.environ.get("PGSERVICE_STORAGE") or spec.storage == default else f" --storage {spec.storage}"
-    return f"pgservice tune --resume {spec.name}{storage}"
-
-
 def next_steps(console, tracking_uri: str, run_id: str | None, what: str = "run",
                experiment_id: str | None = None) -> None:
     """The run's URL in the MLflow UI and how to open the UI (experiment_id, where known,

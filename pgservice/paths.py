@@ -1,5 +1,9 @@
-"""Where commands read and write: tune_configs files, `--output` files, directories they create.
+"""Where commands read and write, and every default they fill in, each defined here once.
 
+The defaults: home (PGSERVICE_HOME, else the working directory), Tune's state
+(<home>/tune_results), reports (<home>/reports/<experiment>), the tune_configs places
+(config_places), a sweep's space file, experiment names, and the trials a local Ray runs at
+once. The checks: `--output` files, directories commands create, names that become paths.
 Every check here runs before any work starts; a problem is one ConfigError line (exit 2).
 """
 
@@ -9,8 +13,32 @@ import os
 from pathlib import Path
 
 from pgservice.engine.config import REPORT_ENV, ConfigError
+from pgservice.engine.presets import configs_dirs
+from pgservice.engine.resources import machine_cpus
+from pgservice.tracking.store import embedded_root
 
-CONFIGS_ENV = "PGSERVICE_CONFIGS"  # the image sets it: where its copy of tune_configs/ is
+
+def home() -> Path:
+    """Where commands write by default: PGSERVICE_HOME, else the working directory (the embedded
+    MLflow store is its mlruns/, tracking/store.py)."""
+    return embedded_root().parent
+
+
+def storage_dir(storage: Path | None = None) -> Path:
+    """Tune's state (--storage): the path given, else <home>/tune_results; absolute."""
+    return (storage or home() / "tune_results").expanduser().resolve()
+
+
+def report_dir(output_dir: Path | None, experiment: str) -> Path:
+    """A report's directory (--output-dir): the path given, else <home>/reports/<experiment>; absolute."""
+    return (output_dir or home() / "reports" / experiment).expanduser().resolve()
+
+
+def trials_at_once(address: str | None, max_concurrent: int | None, trials: int) -> int | None:
+    """The trials of a study a local Ray runs side by side (one CPU each): --max-concurrent,
+    else the machine's CPUs, at most the study's trials; None on a cluster (--address), whose
+    machines are not this one."""
+    return None if address else min(max_concurrent or machine_cpus(), trials)
 
 
 def output_file(path: Path | None) -> Path | None:
@@ -44,13 +72,22 @@ def writable_dir(path: Path, flag: str) -> None:
         raise ConfigError(f"{flag}: {path} is not writable")
 
 
+def config_places() -> list[Path]:
+    """Where a command finds a tune_configs file it reads by default (ablation.yaml, a sweep's
+    space): ./tune_configs first, so a user's own copy wins, then presets.configs_dirs()
+    ($PGSERVICE_CONFIGS, which the image sets, then the directory beside the package).
+
+    Env presets (tune_configs/envs/, engine/presets.py) differ on purpose: they are read from
+    configs_dirs() alone, never from the working directory. TrainConfig fills its fields from
+    the env's preset wherever a config is built, in every Ray worker too, and a worker's
+    working directory is not the driver's; so every process reads the driver's preset file.
+    A file found here is read once, by the command (a sweep saves its space parsed)."""
+    return [Path.cwd() / "tune_configs", *configs_dirs()]
+
+
 def config_file(name: str, flag: str = "--config") -> Path:
-    """A tune_configs file: ./tune_configs, then $PGSERVICE_CONFIGS (the image sets it), then
-    the directory beside the package (a source checkout)."""
-    places = [Path.cwd() / "tune_configs"]
-    if os.environ.get(CONFIGS_ENV):
-        places.append(Path(os.environ[CONFIGS_ENV]))
-    places.append(Path(__file__).resolve().parents[1] / "tune_configs")
+    """A tune_configs file, from the first of config_places() that holds it."""
+    places = config_places()
     for c in places:
         if (c / name).exists():
             return c / name
@@ -80,8 +117,9 @@ def default_experiment(command: str, env: str, algo: str | None = None) -> str:
 
 # -- names that become paths -----------------------------------------------------------------
 # A sweep or ablation name (--name, --resume) is one directory under --storage
-# (orchestration/spec.py: sweep_name); an MLflow experiment name is a directory under the embedded store's artifacts/ and under reports/
-# (the default --output-dir). Neither may reach outside its directory.
+# (orchestration/spec.py: sweep_name); an MLflow experiment name is a directory under the
+# embedded store's artifacts/ and under reports/ (the default --output-dir). Neither may
+# reach outside its directory.
 EXPERIMENT_MAX = 256  # MLflow's experiments.name column
 
 

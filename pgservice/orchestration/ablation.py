@@ -30,12 +30,13 @@ class AblationPlan:
     repetitions: int
     fixed: dict[str, Any]
     variants: dict[str, dict[str, Any]]
-    source: str
+    source: str  # the file it was read from: messages name it, a study records it
 
     def config(self, variant: str, overrides: dict[str, Any] | None = None) -> TrainConfig:
         if variant not in self.variants:
             raise ConfigError(f"{self.source}: no variant {variant!r}")
-        return build_config({**self.fixed, **self.variants[variant], **(overrides or {})}, source=f"{self.source}: {variant}")
+        return build_config({**self.fixed, **self.variants[variant], **(overrides or {})},
+                            source=f"{self.source}: {variant}")
 
 
 def load_ablation(path: Path) -> AblationPlan:

@@ -7,7 +7,7 @@ from typing import Any
 from pgservice.engine.events import FanOutReporter
 from pgservice.orchestration.progress import progress
 from pgservice.orchestration.results import objective_of
-from pgservice.orchestration.space import SearchSpace, point_to_config
+from pgservice.orchestration.space import point_to_config
 from pgservice.orchestration.spec import SweepSpec
 from pgservice.tracking.reporter import SET, MlflowReporter
 from pgservice.tracking.schema import Kind, Metric, Tag
@@ -15,16 +15,17 @@ from pgservice.tracking.sweep_runs import SweepRuns
 from pgservice.tracking.writer import TrackingWriter
 
 
-def confirm_winner(spec: SweepSpec, space: SearchSpace, best: dict[str, Any], n: int, console) -> dict[str, Any]:
+def confirm_winner(spec: SweepSpec, best: dict[str, Any], n: int, console) -> dict[str, Any]:
     """Retrain the winning set on n fresh seeds (after the search's) and log it beside its score."""
     from pgservice.engine.trainer import Trainer  # torch: only when a winner is retrained
 
     overrides = {**spec.trial_overrides(), "repetitions": n, "seed": spec.seed + spec.repetitions}
-    config = point_to_config(space, best["params"], overrides)
+    config = point_to_config(spec.space, best["params"], overrides)
     writer = TrackingWriter(spec.tracking_uri, retry_seconds=spec.tracking_retry_seconds)
     mine = {Tag.SWEEP: spec.sweep_run_id}
-    tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id, run_name=f"confirm {config.label()}",
-                                   tags=mine, run_kind=Kind.CONFIRM, rep_tags=mine, log_models=spec.log_models)
+    tracker = MlflowReporter.start(writer, spec.experiment, config, parent=spec.sweep_run_id,
+                                   run_name=f"confirm {config.label()}", tags=mine, run_kind=Kind.CONFIRM,
+                                   rep_tags=mine, log_models=spec.log_models)
     trainer = Trainer(config, FanOutReporter([tracker]))
     rows = [r.as_dict() for r in trainer.run()]
     score, solved, mean_val = objective_of(rows, progress(trainer))

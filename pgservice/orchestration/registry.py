@@ -21,7 +21,7 @@ def register_best(runs: SweepRuns, spec: SweepSpec, best: dict[str, Any]) -> dic
     uri = runs.model_uri(rep["mlflow_run_id"])
     if not uri:
         return None
-    env = spec.overrides.get("env") or spec.space().fixed.get("env", "CartPole-v1")
+    env = spec.overrides.get("env") or spec.space.fixed.get("env", "CartPole-v1")
     name = f"pgservice-{registered_id(env)}-{spec.algo}"
     tags = {VersionTag.SWEEP: spec.name, VersionTag.SWEEP_RUN_ID: spec.sweep_run_id,
             VersionTag.TRIAL_ID: str(best["trial_id"]), VersionTag.TRIAL_RUN_ID: str(best["mlflow_run_id"]),

@@ -50,10 +50,15 @@ class SearchSpace:
     fixed: dict[str, Any]
     dimensions: list[Dimension]
     selected: dict[str, Any] = field(default_factory=dict)
-    source: str = "space"
+    source: str = "space"  # the file it was read from: messages name it, a study records it
 
     def describe(self) -> dict[str, Any]:
         return {d.name: {d.distribution: list(d.values)} for d in self.dimensions}
+
+    def first_point(self) -> dict[str, Any]:
+        """Each dimension at its first value (a grid's first, a range's low end): the point a
+        new sweep's checks build a config of."""
+        return {d.name: d.values[0] for d in self.dimensions}
 
 
 def load_space(path: Path, algo: str | None = None) -> SearchSpace:
@@ -154,7 +159,6 @@ def point_to_config(space: SearchSpace, point: dict[str, Any], overrides: dict[s
     return build_config(values, source="trial")
 
 
-
 def largest_config(space: SearchSpace, overrides: dict[str, Any], source: str = "trial") -> TrainConfig:
     """The space's point that needs the most memory (memory_estimate grows with every size
     field): each dimension at the probe value of the largest estimate, taken together. The
@@ -163,7 +167,10 @@ def largest_config(space: SearchSpace, overrides: dict[str, Any], source: str = 
     cfg = build_config({**base, **overrides}, source=source)
     worst: dict[str, Any] = {}
     for d in space.dimensions:
-        probes = list(d.values) if d.distribution == "grid" else [d.values[0], d.values[1] - (d.distribution == "randint")]
+        if d.distribution == "grid":
+            probes = list(d.values)
+        else:
+            probes = [d.values[0], d.values[1] - (d.distribution == "randint")]
         configs = [build_config({**base, d.name: plain(v), **overrides}, source=f"{source}: {d.name}") for v in probes]
         pick = max(configs, key=lambda c: sum(memory_estimate(c, 4, 2, 500).values()))
         worst[d.name] = getattr(pick, d.name)
@@ -182,7 +189,8 @@ def check_space_resources(space: SearchSpace, overrides: dict[str, Any], at_once
     envs = next((list(d.values) for d in space.dimensions if d.name == "env"), [cfg.env])
     confirm_cfg = None
     if confirm:
-        again = {**overrides, "repetitions": confirm, "seed": overrides.get("seed", 0) + overrides.get("repetitions", 1)}
+        fresh = overrides.get("seed", 0) + overrides.get("repetitions", 1)  # the seeds after the search's
+        again = {**overrides, "repetitions": confirm, "seed": fresh}
         confirm_cfg = largest_config(space, again, source="--confirm")
     for env_id in envs:
         info = check_env(cfg.model_copy(update={"env": env_id}))

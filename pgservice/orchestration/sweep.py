@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,32 +37,31 @@ from pgservice.orchestration.tune_storage import (
 )
 from pgservice.orchestration.views import LiveTrials, output_console, sweep_results_table
 from pgservice.strict_json import json_safe
-from pgservice.tracking.schema import Kind
 from pgservice.tracking.store import warm_store
 from pgservice.tracking.sweep_runs import SweepRuns, create_sweep_run, study_params
 
 
-def open_study(fields: dict[str, Any], described: dict[str, Any], fixed: dict[str, Any],
-               address: str | None) -> SweepSpec:
-    """A new sweep or ablation: Ray joined (or started) first, then its parent run in MLflow."""
-    fields = {**fields, "fault": fault_from_environment()}  # fault injection for the reliability tests
+def open_study(spec: SweepSpec, address: str | None) -> SweepSpec:
+    """A new sweep or ablation: Ray joined (or started) first, then its parent run in MLflow;
+    returns the spec with that run's id."""
+    spec = replace(spec, fault=fault_from_environment())  # fault injection for the reliability tests
     import ray  # noqa: F401 - imported before the thread, so the two imports never interleave
 
-    warm = warm_store(fields["tracking_uri"])  # MLflow's import and store, read-only, beside Ray's start-up
+    warm = warm_store(spec.tracking_uri)  # MLflow's import and store, read-only, beside Ray's start-up
     init_ray(address)  # join (or start) Ray before anything is written to MLflow
     warm.join(timeout=120)
-    study = fields.get("study", Kind.SWEEP)
-    if study == Kind.ABLATION:
-        what = f"the variants {', '.join(described)}, {fields['repetitions']} repetitions each"
+    described = spec.described()
+    if spec.is_ablation:
+        what = f"the variants {', '.join(described)}, {spec.repetitions} repetitions each"
     else:
-        what = (f"{fields['num_samples']} sets x {fields['repetitions']} repetitions, {fields['search']} search over "
+        what = (f"{spec.num_samples} sets x {spec.repetitions} repetitions, {spec.search} search over "
                 f"{', '.join(described)}")
-    fields["sweep_run_id"] = create_sweep_run(
-        fields["tracking_uri"], fields["experiment"], name=fields["name"], study=study,
-        command=fields.get("command", ""), params=study_params(fields, described, fixed),
-        description=f"{study} {fields['name']} ({fields['algo']}): {what}. Trials are nested below, their "
+    run_id = create_sweep_run(
+        spec.tracking_uri, spec.experiment, name=spec.name, study=spec.study, command=spec.command,
+        params=study_params(asdict(spec), described, spec.space.fixed),
+        description=f"{spec.study} {spec.name} ({spec.algo}): {what}. Trials are nested below, their "
                     f"repetitions below them.")
-    return SweepSpec(**fields)
+    return replace(spec, sweep_run_id=run_id)
 
 
 def _fill_run_ids(runs: SweepRuns, entries: list[dict[str, Any]]) -> None:
@@ -131,19 +130,17 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
             runs.end_leftovers("FAILED", trial_id=entry["trial_id"])
     runs.end_leftovers("KILLED")
     drop_superseded(runs, names, set(trial_ids_by_path(grid).values()) | {e["trial_id"] for e in entries}, entries)
-    described = spec.plan().variants if spec.is_ablation else spec.space().describe()
     summary = {"sweep": spec.name, "kind": spec.study, "search": spec.search, "seed": spec.seed, "algo": spec.algo,
-               "space": described, "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
+               "space": spec.described(), "mlflow_sweep_run_id": spec.sweep_run_id, "wall_seconds": wall,
                "trials": entries}
     best = next((e for e in entries if e["status"] == "TERMINATED"), None)
     if best is not None and not spec.is_ablation:
-        space = spec.space()
         summary["best"] = {"trial_id": best["trial_id"], "params": best["params"], "objective": best["objective"]}
         registered = register_best(runs, spec, best)
         if registered:
             summary["registered_model"] = registered
         if confirm:
-            summary["confirm"] = confirm_winner(spec, space, best, confirm, console)
+            summary["confirm"] = confirm_winner(spec, best, confirm, console)
             if registered:
                 mark_confirmed(runs, registered, summary["confirm"], confirm)
     runs.log_results(results_csv(entries), summary, entries)
@@ -161,7 +158,7 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
     from pgservice.orchestration.mark_scheduler import SchedulerState
     from pgservice.orchestration.searcher_catch_up import SearcherCatchUp
 
-    trainable = tune.with_resources(tune.with_parameters(run_trial, spec=asdict(spec)), {"cpu": 1})
+    trainable = tune.with_resources(tune.with_parameters(run_trial, sweep=spec), {"cpu": 1})
     path = str(spec.directory)
     if restore:
         check_saved_state(spec.directory)
@@ -177,12 +174,13 @@ def _tuner(spec: SweepSpec, live: LiveTrials, restore: bool):
             config.callbacks = _loggers(config.callbacks)
         return tuner
     max_concurrent = spec.max_concurrent or cluster_cpus()
-    param_space = variant_grid(list(spec.plan().variants)) if spec.is_ablation else ray_samplers(spec.space())
+    param_space = variant_grid(list(spec.space.variants)) if spec.is_ablation else ray_samplers(spec.space)
     scheduler = make_scheduler(spec)
     # The scheduler judges `progress`; the searcher (and the final table) the objective. Tune
     # takes one metric in its config only when neither has its own.
     metric = {"metric": "objective", "mode": "max"} if scheduler is None else {}
-    searcher = search_algorithm(spec.search, spec.seed, max_concurrent, metric=None if scheduler is None else "objective")
+    searcher = search_algorithm(spec.search, spec.seed, max_concurrent,
+                                metric=None if scheduler is None else "objective")
     return tune.Tuner(
         trainable,
         param_space=param_space,

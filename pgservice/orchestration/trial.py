@@ -79,13 +79,12 @@ class EpisodeCounter:
         pass
 
 
-def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
+def run_trial(point: dict[str, Any], sweep: SweepSpec) -> None:
     """The Tune trainable: one hyperparameter set, all repetitions in one Trainer."""
     entered = time.perf_counter()
     import ray
     from ray import tune
 
-    sweep = SweepSpec(**spec)
     checkpoint = tune.get_checkpoint()
     state = None
     if checkpoint is not None:  # on the sweep's local (or shared) storage path: read in place

@@ -216,7 +216,8 @@ def sweep_results_table(entries: list[dict[str, Any]], names: list[str]) -> Tabl
         episodes = e.get("episodes_trained")
         rows.append([str(i), str(e["trial_id"]).split("_")[-1], *[str(e["params"][n]) for n in names],
                      f"{e['solved']}/{len(reps)}" if reps else "-", number_or_dash(e["mean_validation_return"]),
-                     "-" if episodes is None else str(episodes), e["status"], *([e.get("error") or ""] if errors else [])])
+                     "-" if episodes is None else str(episodes), e["status"],
+                     *([e.get("error") or ""] if errors else [])])
     columns = ["#", "trial", *[FIELD_LETTERS.get(n, n) for n in names], "solved", "mean val", "episodes", "status",
                *(["error"] if errors else [])]
     return render_table("sets by objective: validated repetitions, then mean validation return", columns, rows,

@@ -1,4 +1,4 @@
-"""How the `pgservice` command leaves (cli.run): with main()'s exit status, after every atexit
+"""How the `pgservice` command leaves (cli/entry.py: run): with main()'s exit status, after every atexit
 handler and non-daemon thread, without Python's module teardown; `pgservice` alone prints
 its help."""
 
@@ -21,7 +21,7 @@ def _run(code: str, cwd: Path) -> subprocess.CompletedProcess:
 def test_exit_handlers_and_threads_finish_before_the_process_ends(tmp_path):
     code = (
         "import atexit, sys, threading, time\n"
-        "from pgservice import cli\n"
+        "from pgservice.cli import entry\n"
         f"out = {str(tmp_path / 'thread.txt')!r}\n"
         "def late():\n"
         "    time.sleep(0.5)\n"
@@ -30,7 +30,7 @@ def test_exit_handlers_and_threads_finish_before_the_process_ends(tmp_path):
         "threading.Thread(target=late).start()\n"
         "atexit.register(lambda: print('handler ran', flush=False))\n"
         "sys.argv = ['pgservice', 'train', '--sigma', '-1']\n"
-        "cli.run()\n"
+        "entry.run()\n"
     )
     proc = _run(code, tmp_path)
     assert proc.returncode == 2, proc.stderr
@@ -44,7 +44,7 @@ def test_an_idle_thread_pool_does_not_keep_the_command_from_ending(tmp_path):
     its workers idle) is stopped as Python's own exit stops it; its queued work is done first."""
     code = (
         "import concurrent.futures, time\n"
-        "from pgservice import cli\n"
+        "from pgservice.cli import entry\n"
         f"out = {str(tmp_path / 'pool.txt')!r}\n"
         "pool = concurrent.futures.ThreadPoolExecutor(2)\n"
         "pool.submit(lambda: None).result()\n"
@@ -54,8 +54,8 @@ def test_an_idle_thread_pool_does_not_keep_the_command_from_ending(tmp_path):
         "        f.write('written')\n"
         "def work():\n"
         "    pool.submit(late)\n"
-        "cli.main = work\n"
-        "cli.run()\n"
+        "entry.main = work\n"
+        "entry.run()\n"
     )
     proc = _run(code, tmp_path)
     assert proc.returncode == 0, proc.stderr
@@ -63,10 +63,11 @@ def test_an_idle_thread_pool_does_not_keep_the_command_from_ending(tmp_path):
 
 
 def test_a_string_exit_and_a_bug_leave_as_python_would(tmp_path):
-    proc = _run("import sys\nfrom pgservice import cli\ncli.main = lambda: sys.exit('no way')\ncli.run()\n", tmp_path)
-    assert (proc.returncode, proc.stderr.strip()) == (1, "no way")
-    proc = _run("from pgservice import cli\ndef boom():\n    raise RuntimeError('a bug')\ncli.main = boom\ncli.run()\n",
+    proc = _run("import sys\nfrom pgservice.cli import entry\nentry.main = lambda: sys.exit('no way')\nentry.run()\n",
                 tmp_path)
+    assert (proc.returncode, proc.stderr.strip()) == (1, "no way")
+    proc = _run("from pgservice.cli import entry\ndef boom():\n    raise RuntimeError('a bug')\nentry.main = boom\n"
+                "entry.run()\n", tmp_path)
     assert proc.returncode == 1 and "Traceback" in proc.stderr and "RuntimeError: a bug" in proc.stderr
 
 

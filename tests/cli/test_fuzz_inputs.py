@@ -420,8 +420,8 @@ def invoke(args: list[str], home: Home, monkeypatch) -> Outcome:
         seen.update(kind="train", config=config, tracking_uri=tracking_uri, experiment=experiment)
         raise Accepted
 
-    def fake_open_study(fields, described, fixed, address):
-        seen.update(kind="study", fields=fields, described=described, fixed=fixed)
+    def fake_open_study(spec, address):
+        seen.update(kind="study", spec=spec)
         raise Accepted
 
     monkeypatch.setattr(run_set_module, "run_set", fake_run_set)
@@ -518,12 +518,9 @@ def check(args: list[str], home: Home, outcome: Outcome, before: dict[str, int],
             assert inside(Path(location.removeprefix("file://")), Path(seen["tracking_uri"][10:]).parent), location
         short_run(seen["config"])
         return
-    fields = seen["fields"]
-    storage = Path(fields["storage"])
-    assert inside(storage / fields["name"], storage) and (storage / fields["name"]).resolve().parent == storage
-    from pgservice.orchestration.spec import SweepSpec
-
-    spec = SweepSpec(**{**fields, "sweep_run_id": "0" * 32})
+    spec = seen["spec"]
+    storage = Path(spec.storage)
+    assert inside(storage / spec.name, storage) and (storage / spec.name).resolve().parent == storage
     names = spec.param_names()
     from pgservice.tracking.store import artifact_location_for
 
@@ -532,10 +529,9 @@ def check(args: list[str], home: Home, outcome: Outcome, before: dict[str, int],
         assert inside(Path(location.removeprefix("file://")), Path(spec.tracking_uri[10:]).parent), location
     if spec.is_ablation:
         assert names == ["variant"]
-        short_run(spec.config_for({"variant": next(iter(spec.plan().variants))}))
+        short_run(spec.config_for({"variant": next(iter(spec.space.variants))}))
     else:
-        space = spec.space()
-        short_run(spec.config_for({d.name: d.values[0] for d in space.dimensions}))
+        short_run(spec.config_for(spec.space.first_point()))
 
 
 def run_case(args: list[str], monkeypatch, command: str, files: dict[str, bytes] | None = None) -> Outcome:

@@ -23,7 +23,7 @@ ALLOWED = {
     "reporting": {"engine", "tracking", "strict_json", "studies"},
     "pipeline": {"engine", "tracking", "reporting", "orchestration", "studies"},
     "orchestration": {"engine", "tracking", "strict_json"},
-    "paths": {"engine"},
+    "paths": {"engine", "tracking"},
     "config_flags": {"engine"},
     "console": {"tracking"},
     "cli": {"engine", "tracking", "reporting", "orchestration", "strict_json", "paths", "config_flags", "console",
