@@ -35,9 +35,10 @@ def report_dir(output_dir: Path | None, experiment: str) -> Path:
 
 
 def trials_at_once(address: str | None, max_concurrent: int | None, trials: int) -> int | None:
-    """The trials of a study a local Ray runs side by side (one CPU each): --max-concurrent,
-    else the machine's CPUs, at most the study's trials; None on a cluster (--address), whose
-    machines are not this one."""
+    """The trials of a study a local Ray runs side by side (one CPU each), what the memory
+    checks assume: --max-concurrent, else the machine's CPUs, at most the study's trials; None
+    on a cluster (--address), whose machines are not this one. (Tune's own limit, set when the
+    sweep runs, is --max-concurrent else the cluster's CPUs: orchestration/sweep.py.)"""
     return None if address else min(max_concurrent or machine_cpus(), trials)
 
 

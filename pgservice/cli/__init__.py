@@ -7,6 +7,5 @@ them); the entry point, its exit codes and the interpreter's teardown in cli/ent
 
 from pgservice.cli.app import app
 from pgservice.cli.entry import main, run
-from pgservice.cli.train import merged_config
 
-__all__ = ["app", "main", "merged_config", "run"]
+__all__ = ["app", "main", "run"]  # run: the console script (pyproject.toml)

@@ -1,9 +1,9 @@
 """The `pgservice` command's entry point: exit codes (main) and the interpreter's teardown (run).
 
-main() runs the command line (cli/app.py) and turns what ends it into an exit status: bad
-input (ConfigError, a usage error) exits 2 with one line on stderr, MLflow refusing the
-writes 1, an interrupt 130. run() is the console script: main(), then the process leaves
-without Python's own teardown of its modules.
+main() runs the command line (cli/app.py) and turns what ends it into an exit status: 2 for
+bad input (a ConfigError, a usage error), with one line on stderr; 1 when MLflow could not
+take the writes; 130 for an interrupt. run() is the console script: main(), then the process
+leaves without Python's own teardown of its modules.
 """
 
 from __future__ import annotations

@@ -177,7 +177,7 @@ def test_same_command_same_numbers(trained, tmp_path):
 
 
 def test_flags_override_yaml(tmp_path):
-    from pgservice.cli import merged_config
+    from pgservice.cli.train import merged_config
 
     f = tmp_path / "c.yaml"
     f.write_text(yaml.safe_dump({"algo": "actor-critic", "sigma": 0.1, "depth": 50}))
@@ -188,7 +188,7 @@ def test_flags_override_yaml(tmp_path):
 def test_tune_config_file_trains_its_selected_set(tmp_path):
     from pathlib import Path
 
-    from pgservice.cli import merged_config
+    from pgservice.cli.train import merged_config
 
     repo = Path(__file__).resolve().parents[2]
     cfg = merged_config(repo / "tune_configs" / "reinforce.yaml", {})

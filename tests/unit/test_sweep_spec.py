@@ -19,8 +19,9 @@ from pgservice.orchestration.space import load_space, point_to_config
 from pgservice.orchestration.spec import SWEEP_FILE, SweepSpec
 from tests.conftest import REPO
 
-SPACE = ("algo: reinforce\nfixed: {budget: 500, hidden: [16]}\n"
-         "space: {sigma: {grid: [0.03, 0.0449, 1e-1]}, hidden: {grid: [[8], [16, 16]]}, gamma: {uniform: [0.99, 1.0]}}\n")
+# (1e-1 is text to YAML: a string value, kept as it is through the saved spec)
+SPACE = ("algo: reinforce\nfixed: {budget: 500, hidden: [16]}\nspace: {sigma: {grid: [0.03, 0.0449, 1e-1]}, "
+         "hidden: {grid: [[8], [16, 16]]}, gamma: {uniform: [0.99, 1.0]}}\n")
 PLAN = "repetitions: 3\nfixed: {budget: 500}\nvariants: {reinforce: {algo: reinforce}, ac: {algo: actor-critic}}\n"
 POINTS = [{"sigma": s, "hidden": h, "gamma": g} for s in (0.03, 0.0449, "1e-1") for h in ([8], [16, 16])
           for g in (0.99, 0.995123456789)]
