@@ -118,12 +118,3 @@ def may_stop_between(spec, before: int, now: int) -> bool:
     if name == "median":
         return now >= spec.grace_episodes
     return False
-
-
-def make_scheduler(spec):
-    """The Tune scheduler of a sweep: orchestration/mark_scheduler.py's make_scheduler, which
-    sweep.py imports from here. Imported when called: it loads Ray, which the flag checks
-    above (run before a sweep starts) need not pay for."""
-    from pgservice.orchestration.mark_scheduler import make_scheduler
-
-    return make_scheduler(spec)

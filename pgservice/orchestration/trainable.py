@@ -23,12 +23,12 @@ from pgservice.orchestration.trial_process import STOP_SECONDS, request_stop, ru
 NAME = "run_trial"  # Tune's trainable name: the trials' directories, the experiment state
 
 
-def make_trainable(spec: dict[str, Any]):
+def make_trainable(sweep: SweepSpec):
     """The trainable Tune runs for a sweep: one CPU a trial, the spec put in the object store."""
     from ray import tune
     from ray.tune.trainable import wrap_function
 
-    class PatientTrial(wrap_function(tune.with_parameters(run_trial, spec=spec), name=NAME)):
+    class PatientTrial(wrap_function(tune.with_parameters(run_trial, sweep=sweep), name=NAME)):
         def cleanup(self) -> None:
             done = request_stop(self.trial_id)
             try:
@@ -40,13 +40,12 @@ def make_trainable(spec: dict[str, Any]):
     return tune.with_resources(PatientTrial, {"cpu": 1})
 
 
-def run_trial(point: dict[str, Any], spec: dict[str, Any]) -> None:
+def run_trial(point: dict[str, Any], sweep: SweepSpec) -> None:
     """One hyperparameter set, all repetitions in one Trainer."""
     entered = time.perf_counter()
     import ray
     from ray import tune
 
-    sweep = SweepSpec(**spec)
     checkpoint = tune.get_checkpoint()
     state = None
     if checkpoint is not None:  # on the sweep's local (or shared) storage path: read in place
