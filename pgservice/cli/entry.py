@@ -16,10 +16,13 @@ import typer
 from pgservice.cli.app import app
 from pgservice.engine.config import ConfigError
 
-try:  # typer >= 0.20 vendors click; older versions use the click package
-    from typer._click import exceptions as click_exceptions
-except ImportError:  # pragma: no cover
-    from click import exceptions as click_exceptions
+# What typer raises for a usage error or a command's own failure: its own click's exceptions
+# are TyperExceptions (typer vendors click); a typer that uses the click package raises click's.
+try:
+    from click import ClickException
+except ImportError:  # pragma: no cover - MLflow depends on click
+    ClickException = typer.TyperException
+USAGE_ERRORS = (typer.TyperException, ClickException)
 
 
 def main() -> None:
@@ -41,19 +44,17 @@ def main() -> None:
     except TrackingError as err:  # MLflow could not take the writes (see README: reliability)
         print(f"{prefix}: error: {err}", file=sys.stderr)
         sys.exit(1)
-    except click_exceptions.NoArgsIsHelpError as err:  # `pgservice` alone: its help, as --help prints it
-        if err.ctx is not None:
-            print(err.ctx.get_help())
-        sys.exit(0)
-    except click_exceptions.UsageError as err:
-        message = " ".join(err.format_message().split())
-        print(f"{prefix}: error: {message}", file=sys.stderr)
-        sys.exit(2)
-    except (typer.Exit, click_exceptions.ClickException) as err:
-        code = getattr(err, "exit_code", 1)
-        if code:
-            print(f"{prefix}: error: {err}", file=sys.stderr)
+    except USAGE_ERRORS as err:
+        context = getattr(err, "ctx", None)
+        if not command and context is not None:  # `pgservice` alone: its help, as --help prints it
+            print(context.get_help())
+            sys.exit(0)
+        code = getattr(err, "exit_code", 1)  # 2 for a usage error, 1 for a command's own
+        message = err.format_message() if hasattr(err, "format_message") else str(err)
+        print(f"{prefix}: error: {' '.join(message.split())}", file=sys.stderr)
         sys.exit(code)
+    except typer.Exit as err:
+        sys.exit(err.exit_code)
     except (typer.Abort, KeyboardInterrupt):
         print(f"{prefix}: interrupted", file=sys.stderr)
         sys.exit(130)
