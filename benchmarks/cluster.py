@@ -110,7 +110,8 @@ def main() -> None:
     ap.add_argument("mode", choices=["nodes", "tracking"])
     ap.add_argument("--num-samples", type=int, default=8)
     ap.add_argument("--budget", type=int, default=None, help="[3000; with --cost, train's 2000]")
-    ap.add_argument("--cost", action="store_true", help="tracking: the server's cost (benchmarks/tracking_load.py cost)")
+    ap.add_argument("--cost", action="store_true",
+                    help="tracking: the server's cost (benchmarks/tracking_load.py cost)")
     ap.add_argument("--base", default="6f59148")
     ap.add_argument("--runs", type=int, default=3)
     ap.add_argument("--modes", type=lambda s: s.split(","), default=["plain", "auth"])

@@ -94,7 +94,8 @@ def same(a, b, path: str = "", one_sided: set | None = None, known: set | None =
 
 
 def tree_for(base: str) -> Path:
-    sha = subprocess.run(["git", "rev-parse", base], cwd=REPO, capture_output=True, text=True, check=True).stdout.strip()
+    sha = subprocess.run(["git", "rev-parse", base], cwd=REPO, capture_output=True, text=True,
+                         check=True).stdout.strip()
     tree = Path(tempfile.gettempdir()) / f"pgservice-base-{sha[:10]}"
     if not (tree / "pgservice").is_dir():
         subprocess.run(["git", "worktree", "add", "--detach", str(tree), sha], cwd=REPO, check=True,
@@ -176,7 +177,8 @@ def main() -> None:
             same_results = same(got["base"]["result"], got["new"]["result"], one_sided=added, known=known)
             row = {"first": order[0], "base": round(got["base"]["wall"], 2), "new": round(got["new"]["wall"], 2),
                    "ratio": round(got["new"]["wall"] / got["base"]["wall"], 3),
-                   "share_base": round(got["base"]["engine_share"], 3), "share_new": round(got["new"]["engine_share"], 3),
+                   "share_base": round(got["base"]["engine_share"], 3),
+                   "share_new": round(got["new"]["engine_share"], 3),
                    "same_results": same_results, "fields_on_one_side": sorted(added),
                    "known_changes": sorted(known), "scratch": {s: got[s]["scratch"] for s in order}}
             rows.append(row)

@@ -110,7 +110,8 @@ def main() -> None:
                 syncs.append(raw_rate(env_id, "gymnasium", n))
             directs.append(direct_rate(env_id, args.direct_trajectories))
         raw, eng, direct = (statistics.median(x) for x in (raws, engines, directs))
-        results[env_id] = {"backend": backend, "batch_envs": n, "raw_steps_per_s": round(raw), "engine_steps_per_s": round(eng),
+        results[env_id] = {"backend": backend, "batch_envs": n, "raw_steps_per_s": round(raw),
+                           "engine_steps_per_s": round(eng),
                            "direct_steps_per_s": round(direct), "engine_over_raw": round(eng / raw, 3),
                            "gymnasium_raw_steps_per_s": round(statistics.median(syncs)) if syncs else None,
                            "engine_over_direct": round(eng / direct, 2),

@@ -51,7 +51,8 @@ def train(args) -> dict:
                    "--no-progress", "--output", str(out), "--experiment", f"prof-{models}-{run}"]
             wall, _ = pgservice(cmd + ([] if models else ["--no-log-models"]), cwd)
             s = json.loads(out.read_text())
-            rows.append({"run": run, "models": models, "wall": round(wall, 2), "summary_wall": round(s["wall_seconds"], 2),
+            rows.append({"run": run, "models": models, "wall": round(wall, 2),
+                         "summary_wall": round(s["wall_seconds"], 2),
                          "tracking": round(s.get("tracking_seconds", float("nan")), 2),
                          "solved": sum(r["status"] == "solved" for r in s["repetitions"])})
     print(f"{'models':>7} {'wall s':>8} {'summary wall s':>15} {'tracking s':>11} {'solved':>7}")
@@ -126,7 +127,8 @@ def sweep(args) -> dict:
         extra = ["--num-samples", str(args.num_samples)] if args.num_samples else []
         command = ["tune", "--algo", args.algo, "--name", "prof", "--no-progress", "--output", "out.json", *extra]
     wall, _ = pgservice(command, cwd)
-    trials = [{"trial": t["trial_id"], "began_s": round(t["began_at"] - started, 2), "total_s": round(t["time_total_s"], 2),
+    trials = [{"trial": t["trial_id"], "began_s": round(t["began_at"] - started, 2),
+               "total_s": round(t["time_total_s"], 2),
                "trainer_s": round(t["trainer_seconds"], 2), "setup_s": round(t["setup_seconds"], 2),
                "outside_trainer_s": round(t["time_total_s"] - t["trainer_seconds"], 2),
                **{k: round(t[k], 2) for k in WAITS}}

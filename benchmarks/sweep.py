@@ -68,7 +68,8 @@ def trial_times(storage: Path, name: str) -> list[dict]:
 
 def sweep(args) -> dict:
     cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
-    cmd = ["tune", "--algo", args.algo, "--name", "bench", "--no-progress", "--output", "out.json", "--seed", str(args.seed)]
+    cmd = ["tune", "--algo", args.algo, "--name", "bench", "--no-progress", "--output", "out.json", "--seed",
+           str(args.seed)]
     wall, _ = pgservice(cmd, cwd)
     out = json.loads((cwd / "out.json").read_text())
     trials = trial_times(cwd / "tune_results", "bench")
@@ -86,7 +87,8 @@ def sweep(args) -> dict:
 
 def _overhead_sweep(args) -> tuple[float, dict, list[dict]]:
     cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
-    cmd = ["tune", "--algo", args.algo, "--name", "ovh", "--no-progress", "--output", "out.json", "--seed", str(args.seed),
+    cmd = ["tune", "--algo", args.algo, "--name", "ovh", "--no-progress", "--output", "out.json", "--seed",
+           str(args.seed),
            "--num-samples", str(args.num_samples), "--budget", str(args.budget), "--max-concurrent", "1"]
     tune_wall, _ = pgservice(cmd, cwd)
     return tune_wall, json.loads((cwd / "out.json").read_text()), trial_times(cwd / "tune_results", "ovh")
@@ -99,7 +101,8 @@ def _overhead_trains(args, sets: list[dict]) -> list[float]:
         flags = []
         for k, v in t["params"].items():
             flags += [f"--{k.replace('_', '-')}", str(v)]
-        wall, _ = pgservice(["train", "--algo", args.algo, *flags, "--budget", str(args.budget), "--seed", str(args.seed),
+        wall, _ = pgservice(["train", "--algo", args.algo, *flags, "--budget", str(args.budget), "--seed",
+                             str(args.seed),
                              "--repetitions", str(len(t["repetitions"])), "--no-progress",
                              "--experiment", f"ovh-train-{i}"], cwd)
         walls.append(wall)
@@ -119,7 +122,8 @@ def overhead(args) -> dict:
             tune_wall, out, trials = _overhead_sweep(args)
             sets = out["trials"]
             train_walls = _overhead_trains(args, sets)
-        pairs.append({"tune_wall_seconds": round(tune_wall, 1), "train_walls_seconds": [round(w, 1) for w in train_walls],
+        pairs.append({"tune_wall_seconds": round(tune_wall, 1),
+                      "train_walls_seconds": [round(w, 1) for w in train_walls],
                       "train_total_seconds": round(sum(train_walls), 1),
                       "ray_overhead_ratio": round(tune_wall / sum(train_walls) - 1.0, 4),
                       "trial_seconds": [round(t["time_total_s"], 1) for t in trials],
@@ -140,7 +144,8 @@ def overhead(args) -> dict:
 
 def _scheduler_sweep(args, scheduler: str) -> dict:
     cwd = Path(tempfile.mkdtemp(prefix="pgservice-bench-"))
-    cmd = ["tune", "--algo", args.algo, "--name", "sched", "--no-progress", "--output", "out.json", "--seed", str(args.seed),
+    cmd = ["tune", "--algo", args.algo, "--name", "sched", "--no-progress", "--output", "out.json", "--seed",
+           str(args.seed),
            "--search", args.search, "--num-samples", str(args.num_samples), "--scheduler", scheduler]
     wall, _ = pgservice(cmd, cwd)
     out = json.loads((cwd / "out.json").read_text())

@@ -770,7 +770,8 @@ def cost(args) -> dict:
         report["modes"][mode] = summary_
         print(f"{mode}: median server CPU base {med['base']['server_cpu_s']} s, new {med['new']['server_cpu_s']} s "
               f"(ratio {summary_['ratio_new_over_base']['server_cpu_s']}); metric path /1000 episodes base "
-              f"{med['base']['metric_path_cpu_per_1000_episodes']}, new {med['new']['metric_path_cpu_per_1000_episodes']} "
+              f"{med['base']['metric_path_cpu_per_1000_episodes']}, "
+              f"new {med['new']['metric_path_cpu_per_1000_episodes']} "
               f"(ratio {summary_['ratio_new_over_base']['metric_path_cpu_per_1000_episodes']}); metric rows "
               f"{med['base']['metric_rows']} -> {med['new']['metric_rows']} "
               f"(ratio {summary_['ratio_new_over_base']['metric_rows']})", flush=True)
@@ -941,7 +942,8 @@ def main(argv: list[str] | None = None) -> None:
             bad("--runs must be >= 1")
         result = cost(args)
     elif args.command == "_split":
-        server = RemoteServer(args.uri, args.server_pid, args.database, json.loads(os.environ.get("LOAD_CLIENT_ENV", "{}")))
+        client_env = json.loads(os.environ.get("LOAD_CLIENT_ENV", "{}"))
+        server = RemoteServer(args.uri, args.server_pid, args.database, client_env)
         ops = [pair for f in args.files for pair in read_stream(Path(f))]
         result = split(server, ops, args.per_kind, args.episodes)
     elif args.command == "replay":

@@ -37,7 +37,10 @@ class Corridor(gym.Env):
         return self._obs(), {}
 
     def step(self, action):
-        move = int(np.sign(np.clip(float(np.asarray(action).reshape(-1)[0]), -1, 1))) if self.continuous else int(action) - 1
+        if self.continuous:
+            move = int(np.sign(np.clip(float(np.asarray(action).reshape(-1)[0]), -1, 1)))
+        else:
+            move = int(action) - 1
         self.pos = int(np.clip(self.pos + move, 0, self.LENGTH))
         done = self.pos == self.LENGTH
         return self._obs(), (1.0 if done else -0.02), done, False, {}

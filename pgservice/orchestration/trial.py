@@ -266,7 +266,8 @@ class TrialAttempt:
         try:
             if self.tracker is not None and self.trainer is not None:
                 if self.trainer.updates != self.objective_update:
-                    score = objective_of([r.as_dict() for r in self.trainer.ordered_results()], progress(self.trainer))[0]
+                    rows = [r.as_dict() for r in self.trainer.ordered_results()]
+                    score = objective_of(rows, progress(self.trainer))[0]
                     self.tracker.log_metrics(SET, [(Metric.OBJECTIVE, score, now_ms(), self.trainer.updates)])
                 self.tracker.close_curves()
                 self.tracker.commit(timeout=STOP_SECONDS / 2)

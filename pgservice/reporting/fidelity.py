@@ -49,12 +49,14 @@ def lr_section(numbers: dict[str, dict[str, Any]], out_dir: Path) -> tuple[list[
     order = sorted(params, key=lambda n: (VARIANTS.index(params[n]["variant"]) if params[n]["variant"] in VARIANTS
                                           else len(VARIANTS), params[n]["lr_actor"], params[n]["lr_critic"] or 0))
     lines = ["## Learning-rate study", "",
-             "| variant | lr_actor | lr_critic | validated | mean validation R | episodes to criterion mean / median / max |",
+             "| variant | lr_actor | lr_critic | validated | mean validation R "
+             "| episodes to criterion mean / median / max |",
              "|---|---|---|---|---|---|"]
     for n in order:
         p, num = params[n], numbers[n]
         mv = num["mean_validation_return"]
-        lines.append(f"| {p['variant']} | {p['lr_actor']:g} | {'-' if p['lr_critic'] is None else format(p['lr_critic'], 'g')} "
+        critic = "-" if p["lr_critic"] is None else format(p["lr_critic"], "g")
+        lines.append(f"| {p['variant']} | {p['lr_actor']:g} | {critic} "
                      f"| {num['validated']}/{num['repetitions']} | {'-' if mv is None else format(mv, '.2f')} | "
                      f"{_episodes(num, 'mean')} / {_episodes(num, 'median')} / {_episodes(num, 'max')} |")
     data: dict[str, Any] = {"cells": {n: {**params[n], **numbers[n]} for n in order}}
@@ -191,7 +193,8 @@ def readings_section(numbers: dict[str, dict[str, Any]]) -> tuple[list[str], dic
     lines += ["### The report's claims under each reading", "",
               f"One-sided Mann-Whitney U per reading; Holm's correction across the readings "
               f"({', '.join(f'({r})' for r in family)}), per claim; supported where the Holm-adjusted p < 0.05"
-              + (f". ({'), ('.join(outside)}) is outside the family: its p uncorrected, no verdict." if outside else ".")
+              + (f". ({'), ('.join(outside)}) is outside the family: its p uncorrected, no verdict."
+                 if outside else ".")
               + " Difference: episodes to the criterion, or final validation return.", "", header,
               "|" + "---|" * (len(by_reading) + 2)]
     results = []
@@ -261,7 +264,8 @@ def write_fidelity_report(out_dir: Path, stages: dict[str, Any], rates: dict[str
     readings = stages["readings"]["data"]["variants"]
     conf = {n: num for n, num in readings.items() if n.startswith("b.")}
     lines += ["", "## The chosen rates on fresh seeds (reading (b): every variant at them)", "",
-              "| cell | validated | mean validation R | episodes to criterion mean / median / max |", "|---|---|---|---|"]
+              "| cell | validated | mean validation R | episodes to criterion mean / median / max |",
+              "|---|---|---|---|"]
     for n, num in conf.items():
         mv = num["mean_validation_return"]
         lines.append(f"| {n} | {num['validated']}/{num['repetitions']} | {'-' if mv is None else format(mv, '.2f')} | "
@@ -271,7 +275,8 @@ def write_fidelity_report(out_dir: Path, stages: dict[str, Any], rates: dict[str
     sweep = stages["sweep"]["data"]
     paper = PAPER_SWEEP["actor-critic"]
     lines += ["", "## The default actor-critic sweep at the chosen rates", "",
-              f"Sets that validated every repetition: {sweep.get('sets_fully_validated')} of {len(sweep.get('sets', []))}"
+              f"Sets that validated every repetition: {sweep.get('sets_fully_validated')} of "
+              f"{len(sweep.get('sets', []))}"
               f" (the report: {paper['sets_validated_5_of_5']} of {paper['sets']}); the sweep's own report is in "
               f"{Path(stages['sweep']['dir']).name}/report.md."]
     lines += ["", "## Wall time", "", "| stage | wall s | MLflow run |", "|---|---|---|"]

@@ -56,7 +56,8 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
             data["variants"][name] = {**num, "paper": paper, "comparison": cmp}
             ce = num["criterion_episodes"]
             paper_count = f" (paper {paper['validated']}/{paper['repetitions']})" if paper else ""
-            cells = [name, f"{num['validated']}/{num['repetitions']}{paper_count}", dash_or(num["mean_validation_return"])]
+            cells = [name, f"{num['validated']}/{num['repetitions']}{paper_count}",
+                     dash_or(num["mean_validation_return"])]
             if on_report_env:
                 cells += [dash_or(paper.get("mean_validation_return")) if paper else "-",
                           dash_or(cmp["mean_validation_return"]["difference"], "+.2f") if cmp else "-"]
@@ -95,7 +96,8 @@ def build_report(tracking_uri: str, experiment: str, out_dir: Path, run_id: str 
                 continue
             data["sets"].append(entry)
             lines.append(f"| {i} | {entry['params']} | {num['validated']}/{num['repetitions']} | "
-                         f"{dash_or(num['mean_validation_return'])} | {dash_or(num['criterion_episodes']['mean'], '.0f')} | "
+                         f"{dash_or(num['mean_validation_return'])} | "
+                         f"{dash_or(num['criterion_episodes']['mean'], '.0f')} | "
                          f"{dash_or(entry['objective'], '.2f')} |")
         full = [s for s in data["sets"] if s["validated"] == s["repetitions"] and s["repetitions"]]
         data["sets_fully_validated"] = len(full)

@@ -109,7 +109,8 @@ TUNE = [
     (["--scheduler", "median", "--reduction-factor", "2"], "--reduction-factor: --scheduler median takes no such"),
     (["--grace-episodes", "500"], "--grace-episodes: only with --scheduler"),
     (["--report-episodes", "0"], "--report-episodes"),
-    (["--scheduler", "asha", "--grace-episodes", "50", "--report-episodes", "100"], "--report-episodes: must be at most"),
+    (["--scheduler", "asha", "--grace-episodes", "50", "--report-episodes", "100"],
+     "--report-episodes: must be at most"),
 ]
 
 SPACES = [
@@ -177,7 +178,8 @@ def snapshot(home: Path, skip: tuple[str, ...] = ()) -> str:
     for top in ("mlruns", "tune_results"):
         for path in sorted((home / top).rglob("*")):
             # (.validate_storage_marker: Ray's empty probe file, touched as Tune's driver starts)
-            if path.is_file() and not path.name.startswith("mlflow.db") and path.name not in (".validate_storage_marker", *skip):
+            if (path.is_file() and not path.name.startswith("mlflow.db")
+                    and path.name not in (".validate_storage_marker", *skip)):
                 st = path.stat()
                 digest.update(f"{path.relative_to(home)}:{st.st_size}:{st.st_mtime_ns}".encode())
     return digest.hexdigest()

@@ -70,7 +70,8 @@ def test_replayed_stream_reproduces_the_recorded_store(tmp_path):
     tl = _tracking_load()
     experiment = "recorded"
     got, files = tl.record(["train", "--algo", "reinforce", "--repetitions", "2", "--budget", "200", "--no-log-models",
-                            "--criterion", "15", "--criterion-window", "10", "--validation-episodes", "50",  # validations
+                            # a criterion reached: validations
+                            "--criterion", "15", "--criterion-window", "10", "--validation-episodes", "50",
                             "--no-progress", "--experiment", experiment, "--output", "out.json"],
                            tmp_path, tmp_path / "recording")
     assert len(files) == 1 and files[0].name.startswith("writer-"), files  # train: one writer for both repetitions
@@ -105,7 +106,8 @@ def test_replayed_stream_reproduces_the_recorded_store(tmp_path):
             assert set(replayed) == set(source)
             for run_name, want in source.items():
                 assert replayed[run_name] == want, run_name
-        assert server.metric_rows() - warm_rows == 2 * sum(len(h) for r in source.values() for h in r["metrics"].values())
+        points = sum(len(h) for r in source.values() for h in r["metrics"].values())
+        assert server.metric_rows() - warm_rows == 2 * points
     finally:
         server.stop()
     assert PostgresCpu().seconds() > 0

@@ -56,7 +56,8 @@ def test_other_actions_take_gymnasiums_step():
 
 def test_only_exact_envs_are_sped_up():
     # A CartPole registered with Sutton and Barto's reward keeps Gymnasium's class.
-    gym.register("pgservice-test/CartPoleSuttonBarto-v1", entry_point="gymnasium.envs.classic_control.cartpole:CartPoleEnv",
+    gym.register("pgservice-test/CartPoleSuttonBarto-v1",
+                 entry_point="gymnasium.envs.classic_control.cartpole:CartPoleEnv",
                  vector_entry_point=GYMNASIUM_VECTOR_CLASS, max_episode_steps=500, kwargs={"sutton_barto_reward": True})
     try:
         env = make_vector_env("pgservice-test/CartPoleSuttonBarto-v1", 2)

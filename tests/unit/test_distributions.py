@@ -37,7 +37,8 @@ def test_categorical_log_prob_is_torch_categorical():
     torch.testing.assert_close(ours, ref)
     two = torch.randn(2, 4, 2)
     a2 = torch.randint(0, 2, (2, 4))
-    torch.testing.assert_close(Categorical(2).log_prob(two, a2), torch.distributions.Categorical(logits=two).log_prob(a2))
+    torch.testing.assert_close(Categorical(2).log_prob(two, a2),
+                               torch.distributions.Categorical(logits=two).log_prob(a2))
 
 
 def test_gaussian_log_prob_is_torch_normal():

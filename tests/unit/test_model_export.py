@@ -81,7 +81,8 @@ def test_a_logged_model_is_ready_linked_to_its_run_and_loads_as_mlflow_logs_it(s
     assert [(m.key, m.value, m.model_id) for m in metrics] == [("validation_mean", 480.0, model_id)]
     mlflow.set_tracking_uri(uri)
     info = mlflow.models.get_model_info(model_uri)
-    assert (info.model_id, info.run_id, info.flavors.keys() >= {"pytorch", "python_function"}) == (model_id, run_id, True)
+    flavors = info.flavors.keys() >= {"pytorch", "python_function"}
+    assert (info.model_id, info.run_id, flavors) == (model_id, run_id, True)
     assert mlflow.pyfunc.load_model(model_uri).predict(np.zeros((5, 4), np.float32)).shape == (5, 2)
 
 
@@ -121,7 +122,8 @@ def test_the_warm_up_traces_the_architectures_to_come(store, monkeypatch):
     x = torch.as_tensor(np.random.default_rng(1).normal(size=(6, 4)).astype(np.float32))
     for seed, sizes, softmax in [(10, (4, 64, 2), True), (11, (4, 64, 1), False)]:
         tensors = _mlp(seed, sizes)
-        model_uri = artifacts.log_torch_model(uri, client.create_run(experiment_id).info.run_id, "m", tensors, softmax)[0]
+        model_uri = artifacts.log_torch_model(uri, client.create_run(experiment_id).info.run_id, "m", tensors,
+                                              softmax)[0]
         with torch.no_grad():
             np.testing.assert_allclose(mlflow.pytorch.load_model(model_uri)(x).numpy(),
                                        export_mlp(tensors, softmax)(x).numpy(), rtol=1e-6, atol=1e-6)

@@ -87,7 +87,8 @@ def test_two_action_fast_path_matches_the_general_rule():
     clean = two_action_actions(gap, None, None, u)
     assert (sample_actions(softmax_numpy(logits.copy()), u) != clean).mean() < 1e-4
     # both weights clipped: the clean probabilities decide
-    dead = two_action_actions(np.array([0.0, 0.0]), np.array([-1.0, -1.0]), np.array([-1.0, -1.0]), np.array([0.2, 0.7]))
+    dead = two_action_actions(np.array([0.0, 0.0]), np.array([-1.0, -1.0]), np.array([-1.0, -1.0]),
+                              np.array([0.2, 0.7]))
     assert dead.tolist() == [0, 1]
 
 

@@ -9,7 +9,8 @@ from pgservice.engine.rollout import play
 
 def constant_policy(action_logits):
     def fn(obs):
-        return np.broadcast_to(np.asarray(action_logits, dtype=np.float32), (*obs.shape[:-1], len(action_logits))).copy()
+        logits = np.asarray(action_logits, dtype=np.float32)
+        return np.broadcast_to(logits, (*obs.shape[:-1], len(action_logits))).copy()
 
     return fn
 
