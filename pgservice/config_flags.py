@@ -24,7 +24,8 @@ from typing import Any, Optional
 
 import typer
 
-from pgservice.engine.config import SELECTED_SETS, ConfigError, TrainConfig
+from pgservice.engine.config import SELECTED_SETS, TrainConfig
+from pgservice.errors import ConfigError
 
 SELECTED = set().union(*SELECTED_SETS.values())  # fields whose default is the report's selected set
 

@@ -12,9 +12,10 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from pgservice.engine.config import REPORT_ENV, ConfigError
+from pgservice.engine.config import REPORT_ENV
 from pgservice.engine.presets import configs_dirs
 from pgservice.engine.resources import machine_cpus
+from pgservice.errors import ConfigError
 from pgservice.tracking.store import embedded_root
 
 

@@ -31,7 +31,7 @@ from typing import Any
 
 import yaml
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.orchestration.ablation import AblationPlan, load_ablation
 from pgservice.orchestration.space import SearchSpace
 from pgservice.orchestration.spec import SweepSpec

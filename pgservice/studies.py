@@ -22,7 +22,8 @@ import math
 import re
 from typing import Any
 
-from pgservice.engine.config import REPORT_ENV, VARIANTS, ConfigError
+from pgservice.engine.config import REPORT_ENV, VARIANTS
+from pgservice.errors import ConfigError
 
 LR_ACTOR = (1e-3, 3e-3)
 LR_CRITIC = (1e-3, 3e-3, 1e-2, 3e-2)

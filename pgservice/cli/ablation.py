@@ -13,7 +13,7 @@ import typer
 from pgservice.cli import options
 from pgservice.config_flags import field_help
 from pgservice.console import claim_verdicts, next_steps, print_report, quiet
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.paths import (
     config_file,
     experiment_name,

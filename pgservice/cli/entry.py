@@ -14,7 +14,7 @@ import sys
 import typer
 
 from pgservice.cli.app import app
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 
 # What typer raises for a usage error or a command's own failure: its own click's exceptions
 # are TyperExceptions (typer vendors click); a typer that uses the click package raises click's.

@@ -9,7 +9,7 @@ import typer
 
 from pgservice.cli import options
 from pgservice.console import next_steps, print_report, quiet
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.paths import experiment_name, report_dir
 
 

@@ -12,7 +12,8 @@ import typer
 from pgservice.cli import options
 from pgservice.config_flags import config_values, with_config_flags
 from pgservice.console import next_steps, quiet
-from pgservice.engine.config import build_config, train_values_from_file
+from pgservice.engine.config import build_config
+from pgservice.engine.config_files import train_values_from_file
 from pgservice.paths import default_experiment, experiment_name, output_file
 
 

@@ -19,7 +19,8 @@ import typer
 from pgservice.cli import options
 from pgservice.config_flags import field_help, with_spec_flags
 from pgservice.console import next_steps, quiet
-from pgservice.engine.config import ALGOS, ConfigError
+from pgservice.engine.config import ALGOS
+from pgservice.errors import ConfigError
 from pgservice.orchestration.spec import SCHEDULER_OPTIONS, TRIAL_SETTINGS, SweepSpec, check_settings
 from pgservice.paths import (
     default_experiment,

@@ -7,7 +7,7 @@ from typing import Optional
 import typer
 
 from pgservice.cli import options
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 
 
 def ui(

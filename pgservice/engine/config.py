@@ -10,14 +10,8 @@ from typing import Annotated, Any, Literal, get_args
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from pgservice.engine.config_files import SPACE_FILE_KEYS, train_values_from_file  # noqa: F401 - re-exported
 from pgservice.engine.presets import preset_values
-from pgservice.errors import ConfigError, one_line, short_repr  # noqa: F401 - one_line re-exported
-from pgservice.safe_yaml import load_yaml, section  # noqa: F401 - re-exported
-
-# The re-exported names are still imported from here by the cli, orchestration, tracking and
-# reporting, where they were before the ground floor (pgservice/errors.py, safe_yaml.py) and
-# config_files.py held them.
+from pgservice.errors import ConfigError, short_repr
 
 Algo = Literal["reinforce", "actor-critic"]
 ALGOS: tuple[str, ...] = get_args(Algo)

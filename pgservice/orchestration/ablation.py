@@ -11,15 +11,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import (
-    ConfigError,
-    TrainConfig,
-    build_config,
-    load_yaml,
-    section,
-    short_repr,
-)
+from pgservice.engine.config import TrainConfig, build_config
 from pgservice.engine.resources import check_resources
+from pgservice.errors import ConfigError, short_repr
+from pgservice.safe_yaml import load_yaml, section
 
 PLAN_FILE_KEYS = frozenset({"repetitions", "fixed", "variants"})
 VARIANT_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")

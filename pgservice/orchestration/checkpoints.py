@@ -15,7 +15,7 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import ConfigError, one_line
+from pgservice.errors import ConfigError, one_line
 
 CHECKPOINT_FILE = "trial.pt"
 

@@ -19,7 +19,7 @@ import os
 import signal
 from dataclasses import dataclass
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 
 ENV_VAR = "PGSERVICE_FAULT"
 ACTIONS = ("raise", "kill", "nan", "kill-uploaded", "kill-upload")

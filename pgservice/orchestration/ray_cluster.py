@@ -9,7 +9,7 @@ from contextlib import contextmanager
 from typing import Any
 from urllib.parse import urlparse
 
-from pgservice.engine.config import ConfigError, one_line
+from pgservice.errors import ConfigError, one_line
 
 # What a trial's worker imports before its first trial (torch alone is ~2 s): a local Ray
 # has its workers import these when they start, at ray.init, so the first trials find them

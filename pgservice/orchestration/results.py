@@ -23,8 +23,7 @@ from typing import Any
 
 from pgservice.engine.lifecycle import State
 from pgservice.engine.results import validated_summary
-from pgservice.orchestration.progress import NO_PROGRESS
-from pgservice.orchestration.schedulers import PROGRESS
+from pgservice.orchestration.progress import NO_PROGRESS, PROGRESS
 from pgservice.strict_json import plain
 
 SOLVED_WEIGHT = 1e6

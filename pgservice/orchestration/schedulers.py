@@ -28,8 +28,7 @@ from __future__ import annotations
 import math
 from typing import Any
 
-from pgservice.engine.config import ConfigError
-from pgservice.orchestration.progress import AT_MARK, GRACE_UNITS, PROGRESS, TIME_ATTR  # noqa: F401 - re-exported
+from pgservice.errors import ConfigError
 
 SCHEDULERS = ("none", "asha", "median", "hyperband")
 DEFAULTS = {"reduction_factor": 3.0, "min_samples": 3}

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.orchestration.space import SearchSpace
 
 SEARCHES = ("random", "optuna")

@@ -21,17 +21,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import (
-    ALGOS,
-    SPACE_FILE_KEYS,
-    ConfigError,
-    TrainConfig,
-    build_config,
-    load_yaml,
-    section,
-)
+from pgservice.engine.config import ALGOS, TrainConfig, build_config
+from pgservice.engine.config_files import SPACE_FILE_KEYS
 from pgservice.engine.presets import PRESET_KEYS
 from pgservice.engine.resources import check_resources, memory_estimate
+from pgservice.errors import ConfigError
+from pgservice.safe_yaml import load_yaml, section
 from pgservice.strict_json import plain
 
 DISTRIBUTIONS = ("grid", "uniform", "loguniform", "randint")

@@ -21,7 +21,8 @@ from dataclasses import MISSING, asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import ConfigError, TrainConfig, one_line
+from pgservice.engine.config import TrainConfig
+from pgservice.errors import ConfigError, one_line
 from pgservice.orchestration.ablation import AblationPlan, check_plan_resources, load_ablation
 from pgservice.orchestration.schedulers import check_scheduler, largest_budget, scheduler_fields
 from pgservice.orchestration.search import check_search

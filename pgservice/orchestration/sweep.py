@@ -17,7 +17,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from pgservice.engine.config import ConfigError, one_line
+from pgservice.errors import ConfigError, one_line
 from pgservice.orchestration.checkpoints import check_checkpoints
 from pgservice.orchestration.confirm import confirm_winner
 from pgservice.orchestration.fault_injection import fault_from_environment

@@ -31,9 +31,9 @@ from pgservice.engine.config import describe_values
 from pgservice.engine.events import FanOutReporter
 from pgservice.orchestration.checkpoints import checkpoint_directory
 from pgservice.orchestration.fault_injection import FaultInjector
-from pgservice.orchestration.progress import episodes_trained, progress, standing_rows
+from pgservice.orchestration.progress import AT_MARK, GRACE_UNITS, PROGRESS, episodes_trained, progress, standing_rows
 from pgservice.orchestration.results import objective_of
-from pgservice.orchestration.schedulers import AT_MARK, GRACE_UNITS, PROGRESS, may_stop_between
+from pgservice.orchestration.schedulers import may_stop_between
 from pgservice.orchestration.spec import SweepSpec
 from pgservice.orchestration.trial_process import STOP_SECONDS, raise_if_stopped, shared_writer
 from pgservice.strict_json import plain

@@ -35,7 +35,7 @@ from typing import NoReturn
 
 import pyarrow.fs as pafs
 
-from pgservice.engine.config import ConfigError, one_line
+from pgservice.errors import ConfigError, one_line
 from pgservice.orchestration.ray_internals import Use, restore_guard
 
 log = logging.getLogger(__name__)

@@ -36,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.tracking.schema import Artifact, Metric, Tag
 
 FORMAT = "1"  # the value of Tag.CURVE_FORMAT

@@ -17,7 +17,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import ClassVar
 
-from pgservice.engine.config import one_line
+from pgservice.errors import one_line
 from pgservice.tracking.errors import transient
 from pgservice.tracking.run_store import RunStore
 from pgservice.tracking.schema import MetricPoint, Tag

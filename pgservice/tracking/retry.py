@@ -18,7 +18,7 @@ import sys
 import time
 import traceback
 
-from pgservice.engine.config import one_line
+from pgservice.errors import one_line
 from pgservice.tracking.errors import transient
 from pgservice.tracking.ops import EndRun, NameRun, Op
 from pgservice.tracking.run_store import RunStore

@@ -7,7 +7,7 @@ import threading
 from pathlib import Path
 from urllib.parse import urlparse
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 
 DEFAULT_HOME_ENV = "PGSERVICE_HOME"
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from pgservice.engine.config import VARIANTS, ConfigError
+from pgservice.engine.config import VARIANTS
+from pgservice.errors import ConfigError
 from pgservice.tracking.curves import read_curve
 from pgservice.tracking.schema import Artifact, Kind, Metric, Tag
 

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 from urllib.parse import urlparse
 
-from pgservice.engine.config import ConfigError, one_line
+from pgservice.errors import ConfigError, one_line
 from pgservice.tracking.store import default_tracking_uri, embedded_root
 
 UI_URL_ENV = "PGSERVICE_UI_URL"

@@ -46,7 +46,8 @@ from hypothesis import event as hypothesis_event
 from hypothesis import strategies as st
 from hypothesis.control import currently_in_test_context
 
-from pgservice.engine.config import ALGOS, SPACE_FILE_KEYS, TrainConfig
+from pgservice.engine.config import ALGOS, TrainConfig
+from pgservice.engine.config_files import SPACE_FILE_KEYS
 from pgservice.orchestration.ablation import PLAN_FILE_KEYS
 from pgservice.orchestration.space import DISTRIBUTIONS
 from tests.conftest import REPO, run_cli

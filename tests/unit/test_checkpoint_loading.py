@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.orchestration.checkpoints import load_trial_state
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.orchestration.fault_injection import Fault, FaultInjector
 from tests.conftest import run_cli
 

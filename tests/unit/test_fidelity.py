@@ -5,11 +5,12 @@ import numpy as np
 import pytest
 import torch
 
-from pgservice.engine.config import VARIANTS, ConfigError, build_config
+from pgservice.engine.config import VARIANTS, build_config
 from pgservice.engine.losses import log_probs, noisy_log_probs
 from pgservice.engine.policy import explore_probabilities, softmax_numpy
 from pgservice.engine.rollout import play
 from pgservice.engine.trainer import Trainer
+from pgservice.errors import ConfigError
 from pgservice.orchestration.ablation import load_ablation
 from pgservice.pipeline import plan_from_data, write_plan
 from pgservice.reporting.fidelity import holm

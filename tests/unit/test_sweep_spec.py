@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.orchestration.ablation import load_ablation
 from pgservice.orchestration.space import load_space, point_to_config
 from pgservice.orchestration.spec import SWEEP_FILE, SweepSpec

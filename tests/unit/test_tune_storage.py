@@ -17,7 +17,7 @@ import pyarrow.fs as pafs
 import pytest
 import ray.cloudpickle as cloudpickle
 
-from pgservice.engine.config import ConfigError
+from pgservice.errors import ConfigError
 from pgservice.orchestration.tune_storage import TMP_MARK, check_saved_state, storage_filesystem
 
 # Writes `old` then, through the storage filesystem, starts a new version and is killed in it.
