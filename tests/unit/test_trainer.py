@@ -19,15 +19,18 @@ FAST = {
 class Recorder:
     def __init__(self):
         self.updates, self.validations, self.finished = [], [], []
+        self.order = []  # ("update", rows) and ("finish", index), as they came
 
     def on_update(self, e):
         self.updates.append(e)
+        self.order.append(("update", list(e.rows)))
 
     def on_validation(self, e):
         self.validations.append(e)
 
     def on_finish(self, e):
         self.finished.append(e)
+        self.order.append(("finish", e.result.index))
 
 
 def results(cfg):
@@ -52,8 +55,18 @@ def test_every_transition_is_reported_and_finished_repetitions_leave_the_batch()
     for r in out:
         assert r.train_episodes <= cfg.budget
         assert len(r.validations) <= cfg.max_attempts
+    # A repetition is in every update until it finishes and in none after; these seeds finish
+    # at different updates, so the batch shrinks while others still train.
+    assert rec.updates[0].rows == [0, 1, 2, 3]
+    active = {0, 1, 2, 3}
+    for kind, what in rec.order:
+        if kind == "update":
+            assert set(what) == active, (what, active)
+        else:
+            active.remove(what)
+    assert not active
     sizes = [len(e.rows) for e in rec.updates]
-    assert sizes == sorted(sizes, reverse=True) and sizes[-1] < 4 or len(set(sizes)) == 1
+    assert sizes == sorted(sizes, reverse=True) and len(set(sizes)) > 2, sizes
     # each update reports exactly f episodes per repetition (or what is left of the budget)
     for e in rec.updates:
         assert all(len(x) == cfg.update_every for x in e.returns)
