@@ -104,35 +104,42 @@ def test_validation_artifact_holds_every_return(trained, tmp_path):
 
 
 def test_logged_models_load_and_play_a_batch(trained):
+    """The README's round trip: each repetition's actor and critic load from MLflow and play a
+    batch of CartPole, and they are that repetition's own networks: the same outputs as the
+    networks the engine hands over when the set is trained again (tests/own_models.py), on
+    every observation of the batch and on fixed probes."""
     import mlflow
     from mlflow import MlflowClient
+
+    from tests.own_models import assert_is_the_runs_model
 
     cwd, out, _ = trained
     uri = f"sqlite:///{cwd / 'mlruns' / 'mlflow.db'}"
     mlflow.set_tracking_uri(uri)
-    run = MlflowClient(uri).get_run(out["repetitions"][0]["mlflow_run_id"])
-    actor = mlflow.pytorch.load_model(run.data.tags["model_uri.actor"])
-    critic = mlflow.pytorch.load_model(run.data.tags["model_uri.critic"])
-    for key in ("model_uri.actor", "model_uri.critic"):  # torch.export programs, not pickles
-        local = Path(mlflow.artifacts.download_artifacts(artifact_uri=run.data.tags[key]))
-        files = {f.name for f in (local / "data").iterdir()}
-        assert files == {"model.pt2"}, files
-    envs = gym.make_vec("CartPole-v1", num_envs=16)
-    obs, _ = envs.reset(seed=0)
-    total = np.zeros(16)
-    alive = np.ones(16, dtype=bool)
-    for _ in range(500):
-        with torch.no_grad():
-            probs = actor(torch.as_tensor(obs)).numpy()
-            values = critic(torch.as_tensor(obs)).numpy()
-        assert probs.shape == (16, 2) and values.shape == (16, 1)
-        np.testing.assert_allclose(probs.sum(-1), 1.0, rtol=1e-5)
-        obs, r, term, trunc, _ = envs.step(probs.argmax(-1))
-        total += r * alive
-        alive &= ~(term | trunc)
-        if not alive.any():
-            break
-    assert total.min() >= 8
+    for rep in out["repetitions"]:
+        run = MlflowClient(uri).get_run(rep["mlflow_run_id"])
+        actor = mlflow.pytorch.load_model(run.data.tags["model_uri.actor"])
+        critic = mlflow.pytorch.load_model(run.data.tags["model_uri.critic"])
+        for key in ("model_uri.actor", "model_uri.critic"):  # torch.export programs, not pickles
+            local = Path(mlflow.artifacts.download_artifacts(artifact_uri=run.data.tags[key]))
+            files = {f.name for f in (local / "data").iterdir()}
+            assert files == {"model.pt2"}, files
+        envs = gym.make_vec("CartPole-v1", num_envs=16)
+        obs, _ = envs.reset(seed=0)
+        seen = []
+        alive = np.ones(16, dtype=bool)
+        for _ in range(500):
+            with torch.no_grad():
+                probs = actor(torch.as_tensor(obs)).numpy()
+                values = critic(torch.as_tensor(obs)).numpy()
+            assert probs.shape == (16, 2) and values.shape == (16, 1)
+            seen.append(obs[alive])
+            obs, r, term, trunc, _ = envs.step(probs.argmax(-1))
+            alive &= ~(term | trunc)
+            if not alive.any():
+                break
+        envs.close()
+        assert_is_the_runs_model(run, actor, critic, np.concatenate(seen))
 
 
 def test_models_are_in_the_runs_experiment_with_params_and_validation_metrics(trained):
