@@ -4,13 +4,13 @@ the PostgreSQL-backed topology is in test_cluster)."""
 import json
 
 import gymnasium as gym
-import numpy as np
 import pytest
 import torch
 import yaml
 
 from tests.conftest import episodes_of, run_cli
 from tests.integration.test_tune import FAST_SPACE
+from tests.own_models import assert_is_the_runs_model
 from tests.servers import MlflowServer
 
 pytestmark = pytest.mark.slow
@@ -46,12 +46,14 @@ def test_tune_over_http_and_model_from_server(server, tmp_path):
     import mlflow
 
     mlflow.set_tracking_uri(server.uri)
-    actor = mlflow.pytorch.load_model(client.get_run(rep_id).data.tags["model_uri.actor"])
+    rep = client.get_run(rep_id)
+    actor = mlflow.pytorch.load_model(rep.data.tags["model_uri.actor"])  # through the server
     env = gym.make_vec("CartPole-v1", num_envs=4)
     obs, _ = env.reset(seed=1)
+    env.close()
     with torch.no_grad():
-        probs = actor(torch.as_tensor(obs)).numpy()
-    assert probs.shape == (4, 2) and np.allclose(probs.sum(-1), 1, atol=1e-5)
+        assert actor(torch.as_tensor(obs)).shape == (4, 2)
+    assert_is_the_runs_model(rep, actor, observations=obs)  # the repetition's own actor
     versions = client.search_model_versions("name = 'pgservice-CartPole-v1-reinforce'")
     assert len(versions) == 1
 
