@@ -35,4 +35,9 @@ def test_tune_refuses_an_unknown_fault_before_any_work(tmp_path):
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "unknown fault 'explode'" in lines[0], proc.stderr
-    assert not list((tmp_path / "tune_results").glob("*/pgservice_sweep.json"))
+    # before any work: no store (tmp_path is PGSERVICE_HOME: no mlruns/mlflow.db), no sweep,
+    # no Tune state: no file written at all (empty directories aside, as for any refusal:
+    # tune makes mlruns/ and tune_results/ before its checks)
+    assert not (tmp_path / "mlruns" / "mlflow.db").exists()
+    written = sorted(str(p.relative_to(tmp_path)) for p in tmp_path.rglob("*") if not p.is_dir())
+    assert not written, written
