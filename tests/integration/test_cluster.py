@@ -14,6 +14,7 @@ import yaml
 
 from tests.conftest import episodes_of, run_cli
 from tests.integration.test_tune import FAST_SPACE
+from tests.own_models import assert_is_the_runs_model
 from tests.servers import MlflowServer, PostgresDatabase, RayCluster
 
 pytestmark = pytest.mark.slow
@@ -74,20 +75,22 @@ def test_sweep_on_two_ray_nodes_tracked_on_the_postgres_backed_server(stack, tmp
     import mlflow
 
     mlflow.set_tracking_uri(server.uri)
+    # the model, read back through the server, plays CartPole and is the repetition's own actor
     actor = mlflow.pytorch.load_model(reps[0].data.tags["model_uri.actor"])
     envs = gym.make_vec("CartPole-v1", num_envs=8)
     obs, _ = envs.reset(seed=3)
     done = np.zeros(8, dtype=bool)
-    total = np.zeros(8)
+    seen = []
     for _ in range(500):
         with torch.no_grad():
             action = actor(torch.as_tensor(obs)).numpy().argmax(-1)
+        seen.append(obs[~done])
         obs, r, term, trunc, _ = envs.step(action)
-        total += r * ~done
         done |= term | trunc
         if done.all():
             break
-    assert total.min() >= 8
+    envs.close()
+    assert_is_the_runs_model(reps[0], actor, observations=np.concatenate(seen))
     assert out["registered_model"]["name"] == "pgservice-CartPole-v1-reinforce"
 
 
