@@ -259,12 +259,12 @@ def test_pip_index_proxy_serves_local_indexes_find_links_and_the_ca(tmp_path):
         proc.wait(timeout=30)
 
 
-@pytest.mark.skipif(shutil.which("docker-compose") is None and shutil.which("docker") is None,
-                    reason="no compose client installed")
 def test_compose_accepts_the_file_with_an_env_file(tmp_path):
     """`config` with the installed client (v2 or Debian's v1.29): the file parses, and without
-    the secrets it refuses."""
-    if subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
+    the secrets it refuses. Which client there is is looked up when the test runs, not when
+    it is collected: in the full suite test_compose_live (tests/integration/, before unit/)
+    has installed one by then on a machine that had none (scripts/ensure-docker.sh)."""
+    if shutil.which("docker") and subprocess.run(["docker", "compose", "version"], capture_output=True).returncode == 0:
         compose = ["docker", "compose"]
     elif shutil.which("docker-compose"):
         compose = ["docker-compose"]
