@@ -9,11 +9,12 @@ import os
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 import yaml
 
 from tests.cli.test_bad_input import check_one_line_exit_2
-from tests.conftest import REPO, run_cli
+from tests.conftest import REPO, curve_of, run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -52,12 +53,25 @@ def test_user_env_trains_through_tune(tmp_path):
                     "--no-log-models"], tmp_path, timeout=900, env=WITH_TESTS)
     assert proc.returncode == 0, proc.stderr[-3000:]
     table = json.loads((tmp_path / "out.json").read_text())
-    assert len(table["trials"]) == 2
+    assert len(table["trials"]) == 2 and all(t["status"] == "TERMINATED" for t in table["trials"]), table["trials"]
     client = _client(tmp_path)
     exp = client.get_experiment_by_name("pgservice-tune-Corridor-v0-reinforce")
     assert exp is not None
     reps = client.search_runs([exp.experiment_id], "tags.`pgservice.kind` = 'repetition'")
     assert len(reps) == 4 and {r.data.params["env"] for r in reps} == {CORRIDOR}
+    trained = {r["mlflow_run_id"]: r for t in table["trials"] for r in t["repetitions"]}
+    assert set(trained) == {r.info.run_id for r in reps}
+    for rep in reps:  # each trained in the corridor: every episode of its series is a corridor walk
+        result = trained[rep.info.run_id]
+        assert result["status"] in ("solved", "failed") and result["reason"] != "error", result
+        curve = curve_of(client, rep.info.run_id)
+        assert 0 < result["train_episodes"] <= 200
+        assert curve["episode"].tolist() == list(range(result["train_episodes"]))
+        # out at step L: 1 - 0.02 (L - 1), L >= 5 (it starts 5 to 7 steps from the exit); still
+        # inside at the 20-step limit: -0.02 x 20
+        length, ret = curve["length"].to_numpy(), curve["return"].to_numpy()
+        timed_out = (length == 20) & np.isclose(ret, -0.4)
+        assert (length >= 5).all() and (np.isclose(ret, 1.0 - 0.02 * (length - 1)) | timed_out).all(), curve
 
 
 def test_preset_fills_train_and_names_the_experiment(tmp_path):
