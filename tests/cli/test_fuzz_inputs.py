@@ -28,9 +28,11 @@ from __future__ import annotations
 import contextlib
 import inspect
 import io
+import json
 import math
 import os
 import shutil
+import sqlite3
 import sys
 import tempfile
 import time
@@ -49,7 +51,7 @@ from hypothesis.control import currently_in_test_context
 from pgservice.engine.config import ALGOS, SPACE_FILE_KEYS, TrainConfig
 from pgservice.orchestration.ablation import PLAN_FILE_KEYS
 from pgservice.orchestration.space import DISTRIBUTIONS
-from tests.conftest import REPO, run_cli
+from tests.conftest import run_cli
 
 pytestmark = pytest.mark.slow
 
@@ -342,10 +344,11 @@ def flag_value(flag: Flag, paths: list[str]) -> st.SearchStrategy:
 
 
 @st.composite
-def argv(draw, command: str, paths: list[str], required: dict[str, list[str]] | None = None,
+def argv(draw, command: str, paths: list[str], required: dict[str, Any] | None = None,
          small: dict[str, str] | None = None, skip: tuple[str, ...] = ()) -> list[str]:
-    """Some of the command's flags with generated values; `small` flags are added with tiny
-    values unless the case sets them (accepted runs stay short); bool flags as given."""
+    """Some of the command's flags with generated values; `required` flags are added unless
+    the case sets them (a value, or a strategy drawn from), `small` ones with tiny values
+    (accepted runs stay short); bool flags as given."""
     flags = [f for f in command_flags(command) if f.opt not in skip]
     chosen = draw(st.lists(st.sampled_from(flags), max_size=4, unique_by=lambda f: f.opt))
     out: list[str] = []
@@ -358,6 +361,7 @@ def argv(draw, command: str, paths: list[str], required: dict[str, list[str]] | 
     given = {f.opt for f in chosen}
     for opt, value in {**(required or {}), **(small or {})}.items():
         if opt not in given:
+            value = draw(value) if isinstance(value, st.SearchStrategy) else value
             out += [opt, *value] if isinstance(value, list) else [opt, value]
     for opt, value in ALWAYS.items():
         if opt not in given and any(f.opt == opt for f in flags):
@@ -617,22 +621,52 @@ def test_ablation_flags(args, monkeypatch):
 
 
 # -- report: the real command against a populated store ----------------------------------------------------
+SWEEP_EXPERIMENT = "populated-sweep"
+
+
 @pytest.fixture(scope="module")
 def populated(tmp_path_factory) -> Path:
+    """A store with a train run (experiment `populated`: nothing to report on) and a one-trial
+    sweep (SWEEP_EXPERIMENT: a report is built)."""
     home = tmp_path_factory.mktemp("populated")
     proc = run_cli(["train", "--repetitions", "1", "--budget", "100", "--no-progress", "--no-log-models",
                     "--experiment", "populated"], home)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    proc = run_cli(["tune", "--algo", "reinforce", "--num-samples", "1", "--repetitions", "1", "--budget", "100",
+                    "--validation-episodes", "5", "--no-progress", "--no-log-models", "--name", "p",
+                    "--experiment", SWEEP_EXPERIMENT], home, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
     return home
 
 
-REPORT_VALUES = st.sampled_from(["populated", "pgservice-train", "0123456789abcdef", "0" * 32])
+REPORT_EXPERIMENTS = st.sampled_from(["populated", "populated", SWEEP_EXPERIMENT])
+ACCEPTED_REPORT = ["--experiment", SWEEP_EXPERIMENT, "--output-dir", "out"]
+
+
+def copy_store(src: Path, dst: Path) -> None:
+    """src's files at dst, as a store of its own: MLflow keeps each experiment's and run's
+    artifact location as an absolute URI, so the copy's are pointed into the copy (else a
+    report accepted in the copy logs its files into src)."""
+    shutil.copytree(src, dst)
+    con = sqlite3.connect(dst / "mlruns" / "mlflow.db")
+    try:
+        with con:
+            for table, column in (("experiments", "artifact_location"), ("runs", "artifact_uri")):
+                con.execute(f'update "{table}" set "{column}" = replace("{column}", ?, ?)', (str(src), str(dst)))
+    finally:
+        con.close()
+
+
+def last_value(args: list[str], opt: str) -> str | None:
+    values = [args[i + 1] for i, a in enumerate(args[:-1]) if a == opt]
+    return values[-1] if values else None
 
 
 @fuzz("report_flags")
 @example(args=["--run-id", "\r", "--experiment", "populated"])  # found by Hypothesis: a two-line message
+@example(args=ACCEPTED_REPORT)  # the accepted path runs whatever Hypothesis draws
 @given(args=argv("report", ["reports", "out", "../outside/r", "/proc/pgservice-r"],
-                 required={"--experiment": "populated"}))
+                 required={"--experiment": REPORT_EXPERIMENTS}))
 def test_report_flags(args, populated, monkeypatch, tmp_path_factory):
     from tests.cli.test_bad_input import snapshot
 
@@ -641,20 +675,35 @@ def test_report_flags(args, populated, monkeypatch, tmp_path_factory):
     try:
         home = Home(root)
         shutil.rmtree(home.home)
-        shutil.copytree(populated, home.home)
+        copy_store(populated, home.home)
         files = home.files()
+        stored = snapshot(home.home)
         outcome = invoke(["report", *args], home, monkeypatch)
         if outcome.error is not None:
             raise AssertionError(f"{args!r} raised {type(outcome.error).__name__}: {outcome.error}")
-        # a train run is neither a sweep nor an ablation: every report of this store is refused
-        lines = [ln for ln in outcome.stderr.splitlines() if ln.strip()]
-        assert outcome.code == 2 and len(lines) == 1, (args, outcome.code, outcome.stderr[-2000:])
-        assert lines[0].startswith("pgservice report: error: ") and "Traceback" not in outcome.stderr, lines
-        assert outcome.seconds < REFUSE_SECONDS + 10, (args, outcome.seconds)  # MLflow opens its store
         after = home.files()
         changed = sorted(k for k in after if after[k] != files.get(k) and "mlflow.db" not in k)
-        assert not changed, (args, changed)
-        assert snapshot(home.home) is not None
+        experiment = last_value(args, "--experiment")
+        if args == ACCEPTED_REPORT:
+            assert outcome.code == 0, (args, outcome.code, outcome.stderr[-2000:])
+        if outcome.code == 0:  # accepted: the sweep's report, where --output-dir (or reports/<experiment>/) says
+            event("accepted, reported")
+            assert experiment == SWEEP_EXPERIMENT, (args, "a train run is neither a sweep nor an ablation")
+            given = last_value(args, "--output-dir")
+            out_dir = Path(os.path.abspath(home.home / given)) if given else home.home / "reports" / experiment
+            sweep = json.loads((out_dir / "sweep.json").read_text())
+            assert len(sweep["sets"]) == 1 and "Tables 2-3" in (out_dir / "report.md").read_text()
+            for name in changed:  # the report, and its copy logged to the sweep's run
+                assert inside(root / name, out_dir) or inside(root / name, home.home / "mlruns"), (args, name)
+            assert "Traceback" not in outcome.stderr + outcome.stdout, args
+        else:
+            lines = [ln for ln in outcome.stderr.splitlines() if ln.strip()]
+            event(f"refused: {_what(lines[0] if lines else '')}")
+            assert outcome.code == 2 and len(lines) == 1, (args, outcome.code, outcome.stderr[-2000:])
+            assert lines[0].startswith("pgservice report: error: ") and "Traceback" not in outcome.stderr, lines
+            assert outcome.seconds < REFUSE_SECONDS + 10, (args, outcome.seconds)  # MLflow opens its store
+            assert not changed, (args, changed)
+            assert snapshot(home.home) == stored, (args, "a refused report changed the store")
     finally:
         shutil.rmtree(root, ignore_errors=True)
     assert snapshot(populated) == before
@@ -764,14 +813,22 @@ def test_issue_17_classes(command, args, data, needle, monkeypatch):
 
 def test_generators_cover_every_field_and_flag():
     """The schema drives the generators: every TrainConfig field has a value generator, and
-    every command's flags are found from its parameters."""
+    every command's flags are found from its parameters: exactly the options its command line
+    takes (click's, through typer's public get_command), each bool with its --no- form."""
+    import typer
+
+    from pgservice.cli import app
+
     for name in TrainConfig.model_fields:
         valid_value(name), bad_value(name)
+    group = typer.main.get_command(app)
     for command in ("train", "tune", "reproduce-ablation", "report"):
-        opts = {f.opt for f in command_flags(command)}
-        assert "--experiment" in opts or command == "train" and "--experiment" in opts
+        flags = command_flags(command)
+        options = [p for p in group.commands[command].params if p.param_type_name == "option"]
+        assert sorted(f.opt for f in flags) == sorted(p.opts[0] for p in options), command
+        assert sorted(f.negative for f in flags if f.negative) == sorted(o for p in options for o in p.secondary_opts)
+        assert "--experiment" in {f.opt for f in flags}, command
     assert {f.name for f in command_flags("train")} >= set(TrainConfig.model_fields)
-    assert REPO.exists()
 
 
 def test_tune_in_a_real_process_writes_only_where_the_readme_says(tmp_path):
