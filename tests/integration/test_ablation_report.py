@@ -56,6 +56,7 @@ def test_every_ablation_number_recomputed_from_mlflow(ablation):
         got = data["variants"][name]
         assert got["repetitions"] == 3 and got["validated"] == len(solved)
         vals = [r.data.metrics["validation_last"] for r in solved]
+        assert sorted(got["validation_returns"]) == sorted(vals)
         assert got["mean_validation_return"] == (pytest.approx(np.mean(vals)) if vals else None)
         crit = [r.data.metrics["criterion_episodes"] for r in reps if "criterion_episodes" in r.data.metrics]
         ce = got["criterion_episodes"]
@@ -73,15 +74,31 @@ def test_every_ablation_number_recomputed_from_mlflow(ablation):
 
 
 def test_claims_stated_in_words(ablation):
+    """Each claim in words with its numbers; every tested claim's difference inside its
+    bootstrap CI and its p-value recomputed (scipy's Mann-Whitney U over the variants' values,
+    which the test above recomputes from MLflow), its verdict the p's; at least one is tested."""
+    from scipy.stats import mannwhitneyu
+
     _, data = ablation
     claims = {c["claim"]: c for c in data["claims"]}
-    first = claims["Bootstrapping converges faster than baseline subtraction"]
-    assert first["verdict"] in ("supported", "not supported", "not tested")
-    assert "Bootstrapping converges faster" in first["words"]
-    if first["verdict"] != "not tested":
-        assert first["ci95"][0] <= first["difference"] <= first["ci95"][1]
-        assert 0.0 <= first["p_value"] <= 1.0
+    assert "Bootstrapping converges faster than baseline subtraction" in claims
     assert any(c.startswith("The full actor-critic validates higher") for c in claims)
+    tested = 0
+    for name, c in claims.items():
+        assert c["words"].startswith(f"{name}: "), c["words"]
+        a, b = (data["variants"][c[k]]["criterion_episodes"]["values"] if "converges" in name
+                else data["variants"][c[k]]["validation_returns"] for k in ("a", "b"))
+        if len(a) < 2 or len(b) < 2:
+            assert c["verdict"] == "not tested" and "not enough repetitions" in c["words"], c
+            continue
+        tested += 1
+        p = mannwhitneyu(a, b, alternative="less" if "converges" in name else "greater").pvalue
+        assert c["p_value"] == pytest.approx(p, abs=1e-12), c
+        assert c["difference"] == pytest.approx(np.mean(a) - np.mean(b)), c
+        assert c["ci95"][0] <= c["difference"] <= c["ci95"][1], c
+        assert c["verdict"] == ("supported" if p < 0.05 else "not supported"), c
+        assert f"p = {c['p_value']:.3g}" in c["words"] and f"difference {c['difference']:+.1f}" in c["words"], c
+    assert tested, "no claim had the values to be tested: the CI and p checks never ran"
 
 
 def test_report_files_and_figures_are_real_images(ablation):

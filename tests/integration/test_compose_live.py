@@ -263,9 +263,14 @@ def test_sweep_runs_on_several_nodes_tracked_behind_the_login(stack):
         assert any(p.name == "model.pt2" and p.stat().st_size > 0 for p in local.rglob("*")), list(local.rglob("*"))
     import torch
 
+    from tests.own_models import assert_is_the_runs_model
+
     actor = mlflow.pytorch.load_model(reps[0].data.tags["model_uri.actor"])
-    probs = actor(torch.zeros(3, 4))
-    assert probs.shape == (3, 2) and torch.allclose(probs.sum(-1), torch.ones(3))
+    with torch.no_grad():
+        assert actor(torch.zeros(3, 4)).shape == (3, 2)
+    # the repetition's own actor: its set trained again here gives the same outputs (the
+    # image's torch is the host's 2.13.0 CPU build; the tolerance is tests/own_models.py's)
+    assert_is_the_runs_model(reps[0], actor, observations=torch.zeros(3, 4).numpy())
     # the registry entry
     versions = client(stack).search_model_versions(f"name='{MODEL}'")
     assert versions and out["registered_model"]["name"] == MODEL

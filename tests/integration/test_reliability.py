@@ -169,6 +169,10 @@ def test_killed_driver_resumes_with_the_searchers_state(tmp_path):
             continue
         if sum(r.info.status == "FINISHED" for r in trials) >= 2:
             break
+    else:  # the progress never came: fail, not a kill at some other point that then passes
+        os.killpg(driver.pid, signal.SIGKILL)
+        driver.wait()
+        pytest.fail("two trials did not finish within 600 s: the driver was not killed where this test means")
     os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()
     time.sleep(3)

@@ -165,6 +165,10 @@ def test_interrupted_sweep_resumes_to_exactly_the_planned_trials(tmp_path):
         reps = kinds.get("repetition", [])
         if reps and any("pgservice.curve" in r.data.tags for r in reps):
             break
+    else:  # no checkpointed progress: fail, not a kill before any that then passes
+        os.killpg(driver.pid, signal.SIGKILL)
+        driver.wait()
+        pytest.fail("no repetition committed its series within 300 s: nothing to resume from")
     assert driver.poll() is None, driver.stderr.read().decode()[-3000:]
     os.killpg(driver.pid, signal.SIGKILL)
     driver.wait()

@@ -8,10 +8,12 @@ is not used. On a failure each page's screenshot is kept under test-artifacts/ui
 
 from __future__ import annotations
 
+import hashlib
 import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -111,9 +113,30 @@ def _expand(page, run_id: str) -> None:
     page.locator(f"[row-id='{run_id}'] [col-id='attributes.`Run Name`'] button").first.click()
 
 
-def _wait_for_image(page) -> None:
-    """An artifact image the UI fetched (a blob: URL) is rendered with real pixels."""
-    page.wait_for_function("() => [...document.images].some(i => i.src.startsWith('blob:') && i.naturalWidth > 100)")
+# Per image the UI shows from a fetched artifact (a blob: URL) and has decoded: its width in
+# pixels and the SHA-256 of its bytes.
+_BLOB_IMAGES = """async () => {
+    const out = [];
+    for (const i of [...document.images]) {
+        if (!i.src.startsWith('blob:') || !i.complete || i.naturalWidth === 0) continue;
+        const digest = await crypto.subtle.digest('SHA-256', await (await fetch(i.src)).arrayBuffer());
+        out.push([i.naturalWidth, [...new Uint8Array(digest)].map(b => b.toString(16).padStart(2, '0')).join('')]);
+    }
+    return out;
+}"""
+
+
+def _wait_for_image(page, client, run_id: str, path: str, tmp_path: Path, timeout: float = 30) -> None:
+    """The artifact image `path` of the run is what the UI shows: an image it decoded (real
+    pixels, the PNG's own width) whose bytes are the artifact's."""
+    png = Path(client.download_artifacts(run_id, path, str(tmp_path))).read_bytes()
+    want = [int.from_bytes(png[16:20], "big"), hashlib.sha256(png).hexdigest()]  # IHDR: the width
+    deadline = time.monotonic() + timeout
+    shown = page.evaluate(_BLOB_IMAGES)
+    while want not in shown and time.monotonic() < deadline:
+        time.sleep(0.25)
+        shown = page.evaluate(_BLOB_IMAGES)
+    assert want in shown, (path, want, shown)
 
 
 # The chart card titled `name` holds one plotly plot with a drawn line. A card not drawn yet
@@ -183,8 +206,10 @@ def test_sweep_trials_and_repetitions_nest_in_the_run_table(page, ui, store):
         assert "seed" in rep.info.run_name and trial.info.run_name in rep.info.run_name
 
 
-def test_a_repetition_shows_its_training_curve_and_validation_histogram(page, ui, store):
-    _, runs, _ = store
+def test_a_repetition_shows_its_training_curve_and_validation_histogram(page, ui, store, tmp_path):
+    from mlflow import MlflowClient
+
+    home, runs, _ = store
     exp_id, sweep_runs = runs["pgservice-tune-reinforce"]
     rep = next(r for r in _by_kind(sweep_runs, "repetition") if r.data.metrics.get("validation_attempts"))
     page.goto(f"{ui}/#/experiments/{exp_id}/runs/{rep.info.run_id}/model-metrics{ML}")
@@ -193,7 +218,8 @@ def test_a_repetition_shows_its_training_curve_and_validation_histogram(page, ui
     page.goto(f"{ui}/#/experiments/{exp_id}/runs/{rep.info.run_id}/artifacts{ML}")
     page.get_by_text("validation", exact=True).first.click()
     page.get_by_text("attempt_1_hist.png", exact=True).first.click()
-    _wait_for_image(page)
+    _wait_for_image(page, MlflowClient(f"sqlite:///{home / 'mlruns' / 'mlflow.db'}"), rep.info.run_id,
+                    "validation/attempt_1_hist.png", tmp_path)
     # the per-episode series, among the run's artifacts (tracking/curves.py)
     page.get_by_text("curve", exact=True).first.click()
     page.get_by_text("episodes.parquet", exact=True).first.wait_for()
@@ -236,13 +262,18 @@ def test_two_repetitions_learning_curves_compare_in_one_chart(page, ui, store):
 
 
 def test_the_experiments_models_and_the_registered_version(page, ui, store):
-    _, runs, _ = store
+    from mlflow import MlflowClient
+
+    home, runs, _ = store
     exp_id, sweep_runs = runs["pgservice-tune-reinforce"]
     sweep = _by_kind(sweep_runs, "sweep")[0]
     page.goto(f"{ui}/#/experiments/{exp_id}/models{ML}")
     page.get_by_text("actor", exact=True).first.wait_for()
-    rep_names = {r.info.run_name for r in _by_kind(sweep_runs, "repetition")}
-    assert any(page.get_by_text(n, exact=True).count() for n in rep_names)  # each model names its source run
+    names = {r.info.run_id: r.info.run_name for r in sweep_runs}
+    models = MlflowClient(f"sqlite:///{home / 'mlruns' / 'mlflow.db'}").search_logged_models(experiment_ids=[exp_id])
+    assert models and all(m.source_run_id in names for m in models), models
+    for m in models:  # each model names its source run
+        page.get_by_text(names[m.source_run_id], exact=True).first.wait_for()
     name = "pgservice-CartPole-v1-reinforce"
     page.goto(f"{ui}/#/models/{name}{ML}")
     page.get_by_text("Version 1", exact=True).first.wait_for()
@@ -251,8 +282,10 @@ def test_the_experiments_models_and_the_registered_version(page, ui, store):
     assert page.get_by_text(sweep.info.run_id).first.is_visible()  # the version's sweep_run_id tag
 
 
-def test_the_ablation_run_holds_the_report(page, ui, store):
-    _, runs, _ = store
+def test_the_ablation_run_holds_the_report(page, ui, store, tmp_path):
+    from mlflow import MlflowClient
+
+    home, runs, _ = store
     exp_id, ablation_runs = runs["pgservice-ablation"]
     ablation = _by_kind(ablation_runs, "ablation")[0]
     page.goto(f"{ui}/#/experiments/{exp_id}/runs/{ablation.info.run_id}/artifacts{ML}")
@@ -262,4 +295,5 @@ def test_the_ablation_run_holds_the_report(page, ui, store):
     page.get_by_text("report.md", exact=True).first.click()
     page.get_by_text("pgservice report: ablation").first.wait_for()  # the markdown, rendered
     page.get_by_text("curves_all.png", exact=True).first.click()
-    _wait_for_image(page)
+    _wait_for_image(page, MlflowClient(f"sqlite:///{home / 'mlruns' / 'mlflow.db'}"), ablation.info.run_id,
+                    "report/curves_all.png", tmp_path)
