@@ -7,11 +7,11 @@ import re
 import shutil
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import pytest
 import requests
+import tomllib
 import yaml
 
 from pgservice.orchestration.ray_cluster import WORKER_PRELOAD
