@@ -17,9 +17,6 @@ x-image: &image
 x-ray-env: &ray-env
   RAY_AUTH_MODE: token
   RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:?set RAY_AUTH_TOKEN in docker/.env}
-  # Ray workers import what a trial needs when they start, not in its first seconds
-  # (pgservice/orchestration/ray_cluster.py: WORKER_PRELOAD, the same list)
-  RAY_preload_python_modules: torch,gymnasium,pgservice.engine.trainer,pgservice.orchestration.trial
   # trials write to MLflow from every Ray node, the driver from the pgservice service
   MLFLOW_TRACKING_URI: http://mlflow:5000
   MLFLOW_TRACKING_USERNAME: ${MLFLOW_ADMIN_USERNAME:-admin}

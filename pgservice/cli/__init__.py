@@ -2,7 +2,7 @@
 
 Bad input ends with one line on stderr naming the problem and exit status 2, before any
 work is done or anything is written to MLflow. One module per command (cli/app.py registers
-them); the entry point, its exit codes and the interpreter's teardown in cli/entry.py.
+them); the entry point, its exit codes and Ray left at its end in cli/entry.py.
 """
 
 from pgservice.cli.app import app

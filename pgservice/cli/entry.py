@@ -1,9 +1,9 @@
-"""The `pgservice` command's entry point: exit codes (main) and the interpreter's teardown (run).
+"""The `pgservice` command's entry point: exit codes (main), and Ray left at its end (run).
 
 main() runs the command line (cli/app.py) and turns what ends it into an exit status: 2 for
 bad input (a ConfigError, a usage error), with one line on stderr; 1 when MLflow could not
-take the writes; 130 for an interrupt. run() is the console script: main(), then the process
-leaves without Python's own teardown of its modules.
+take the writes; 130 for an interrupt. run() is the console script: main(), then Ray is
+left before Python's ordinary exit.
 """
 
 from __future__ import annotations
@@ -61,47 +61,13 @@ def main() -> None:
 
 
 def run() -> None:
-    """The `pgservice` command: main(), then leave without tearing the interpreter down.
-
-    A sweep's driver holds ~4 000 modules (Ray, Tune, MLflow, pandas, SQLAlchemy); Python's
-    own teardown of them took ~2 s after the work was done. Everything that matters at exit
-    still runs first: non-daemon threads are joined, Ray is shut down (ray_cluster.shutdown_ray,
-    without Ray's own idle waits) and every atexit handler runs (multiprocessing's joins of its
-    children and queues, logging's flush); only the module teardown and final garbage
-    collection are skipped. Bugs (any exception but SystemExit) leave the ordinary way, with
-    their traceback. main() itself stays callable in-process (tests call it)."""
-    import atexit
-    import threading
-
+    """The `pgservice` command: main(), then Ray left (ray_cluster.shutdown_ray: a joined
+    cluster is only disconnected from, a local Ray of the command's own stopped) before the
+    interpreter's ordinary exit. main() itself stays callable in-process (tests call it)."""
     try:
         main()
-        code = 0
-    except SystemExit as err:
-        if err.code is None or isinstance(err.code, int):
-            code = err.code or 0
-        else:  # sys.exit("message"): Python prints it and exits 1
-            print(err.code, file=sys.stderr)
-            code = 1
-    run_exitfuncs = getattr(atexit, "_run_exitfuncs", None)
-    if run_exitfuncs is None:  # not CPython: the ordinary exit
-        sys.exit(code)
-    # As Python's own exit does, threading's exit callbacks first: concurrent.futures' stops
-    # the idle workers of every thread pool still alive (MLflow's artifact repositories keep
-    # one each), which a join would otherwise wait on for ever; queued work is done first.
-    for callback in reversed(getattr(threading, "_threading_atexits", [])):
-        callback()
-    for thread in threading.enumerate():
-        if thread is not threading.main_thread() and not thread.daemon:
-            thread.join()
-    if "ray" in sys.modules:  # a command that used Ray: leave it without Ray's exit-time waits
-        from pgservice.orchestration.ray_cluster import shutdown_ray
+    finally:
+        if "ray" in sys.modules:  # a command that used Ray
+            from pgservice.orchestration.ray_cluster import shutdown_ray
 
-        shutdown_ray()
-    run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):  # a closed pipe (`| head`) or stream: nothing more to say there
-            pass
-    os._exit(code)
-
+            shutdown_ray()

@@ -21,7 +21,7 @@ from pgservice.errors import ConfigError, one_line
 from pgservice.orchestration.checkpoints import check_checkpoints
 from pgservice.orchestration.confirm import confirm_winner
 from pgservice.orchestration.fault_injection import fault_from_environment
-from pgservice.orchestration.ray_cluster import cluster_cpus, init_ray, trials_in_prestarted_workers
+from pgservice.orchestration.ray_cluster import cluster_cpus, init_ray
 from pgservice.orchestration.ray_internals import RestoreFailed
 from pgservice.orchestration.registry import mark_confirmed, register_best
 from pgservice.orchestration.results import results_csv, sweep_entries, trial_ids_by_path
@@ -104,7 +104,7 @@ def run_sweep(spec: SweepSpec, *, address: str | None, resume: bool, confirm: in
         spec.save()
     status = "FAILED"
     try:
-        with live, no_restart_on_a_failed_restore(), trials_in_prestarted_workers():
+        with live, no_restart_on_a_failed_restore():
             grid = tuner.fit()
         status = "FINISHED"
     except RestoreFailed as err:  # before any trial ran: the sweep's runs stay as the killed driver left them

@@ -6,13 +6,9 @@ import os
 import tempfile
 import threading
 import time
-from collections.abc import Iterator
-from contextlib import contextmanager
 
 import numpy as np
 
-# torch.export's programs by architecture, for this process (the tracking writer's): see _export_once.
-_PROGRAMS: dict[tuple, tuple] = {}
 # torch.export is not thread-safe ("Refusing to stomp on existing FakeTensor reducer" when two
 # threads export at once): a model's local save holds this; its requests do not.
 _SAVING = threading.Lock()
@@ -99,7 +95,7 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "model")
-            with _SAVING, _export_once():
+            with _SAVING:
                 mlflow.pytorch.save_model(
                     module,
                     path,
@@ -120,78 +116,13 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     return f"models:/{model.model_id}", own
 
 
-@contextmanager
-def _export_once() -> Iterator[None]:
-    """While MLflow saves a model: torch.export traces each architecture once per process.
-
-    An exported program holds the traced module's own parameters (`ep.state_dict` is them),
-    so a later model of the same architecture (layer shapes, activations, softmax, example
-    and dynamic shapes) has its weights copied into that module and gets the same program,
-    now holding its weights: `torch.export.save` then writes what tracing it would have. Half
-    of a model's export cost was the trace (0.065 s of 0.22 s here). Anything the check
-    below does not recognise is traced as usual.
-    """
-    import torch
-
-    real = torch.export.export
-
-    def export(mod, args, *rest, **kw):
-        key = (_architecture(mod), tuple((tuple(a.shape), str(a.dtype)) for a in args), repr(rest),
-               repr(sorted(kw.items())))
-        hit = _PROGRAMS.get(key) if key[0] is not None else None
-        if hit is not None:
-            template, program = hit
-            with torch.no_grad():
-                for (_, mine), (_, theirs) in zip(template.named_parameters(), mod.named_parameters(), strict=True):
-                    mine.copy_(theirs)
-            return program
-        program = real(mod, args, *rest, **kw)
-        if key[0] is not None and _holds_parameters(program, mod):
-            _PROGRAMS[key] = (mod, program)
-        return program
-
-    torch.export.export = export
-    try:
-        yield
-    finally:
-        torch.export.export = real
-
-
-def _architecture(module) -> tuple | None:
-    """What makes two exported MLPs trace alike: the layers' classes and shapes; None for
-    anything but Linear, ReLU, Tanh and Softmax layers of an eval-mode module."""
-    import torch
-
-    if module.training:
-        return None
-    parts = []
-    for layer in module.children():
-        if type(layer) is torch.nn.Linear:
-            parts.append((torch.nn.Linear, layer.in_features, layer.out_features, layer.bias is not None,
-                          str(layer.weight.dtype)))
-        elif type(layer) in (torch.nn.ReLU, torch.nn.Tanh):
-            parts.append((type(layer),))
-        elif type(layer) is torch.nn.Softmax:
-            parts.append((torch.nn.Softmax, layer.dim))
-        else:
-            return None
-    return (type(module), tuple(parts)) if parts else None
-
-
-def _holds_parameters(program, module) -> bool:
-    """The program's state is exactly the module's parameters (the same tensors), nothing else."""
-    state = program.state_dict
-    params = dict(module.named_parameters())
-    return (set(state) == set(params) and all(state[k] is params[k] for k in params)
-            and not getattr(program, "constants", {}))
-
-
 def warm_up(models: bool = True, architectures: list | None = None) -> None:
     """Import matplotlib's figure path and, with models, save an MLP the way log_torch_model
-    does into a scratch directory, one of each architecture given ((layer sizes, softmax),
-    the models the process will log; else a small one): the first real model or figure of
-    this process then costs what the later ones do (torch.export traces an architecture once
-    per process, _export_once). Any failure is left to the real call."""
+    does into a scratch directory (the first of the architectures given, (layer sizes,
+    softmax), the models the process will log; else a small one): the first real model or
+    figure of this process then costs about what the later ones do (a process's first
+    torch.export loads and compiles what every later one reuses). Any failure is left to the
+    real call."""
     import shutil
     import tempfile
 
@@ -209,11 +140,11 @@ def warm_up(models: bool = True, architectures: list | None = None) -> None:
 
         scratch = tempfile.mkdtemp(prefix="pgservice-warm-")
         try:
-            for i, (sizes, softmax) in enumerate(architectures or [((2, 3, 2), True)]):
+            for i, (sizes, softmax) in enumerate((architectures or [((2, 3, 2), True)])[:1]):
                 tensors = []
                 for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
                     tensors += [torch.zeros(fan_in, fan_out), torch.zeros(1, fan_out)]
-                with _SAVING, _export_once():  # the example as log_torch_model's: 8 rows
+                with _SAVING:  # the example as log_torch_model's: 8 rows
                     mlflow.pytorch.save_model(export_mlp(tensors, softmax), f"{scratch}/model{i}",
                                               input_example=np.zeros((8, sizes[0]), dtype=np.float32),
                                               pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],

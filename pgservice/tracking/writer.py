@@ -142,17 +142,23 @@ class TrackingWriter:
             return {}
         self.closed = True
         self._inbox.put(_Stop())
+        stopped = False
         try:
             while True:
                 state = self._receive(self._timeout(timeout))
                 self.experiments.update(state.experiments)
                 if state.stopped:
+                    stopped = True
                     break
         finally:
-            self._process.join(timeout=30)
-            if self._process.is_alive():
-                self._inbox.cancel_join_thread()
-                self._process.kill()
+            # Stopped, the writer has written everything and answered: its interpreter's
+            # teardown is left to finish by itself (a daemon: ended at this process's exit if
+            # it has not). Otherwise it is given 30 s, then killed.
+            if not stopped:
+                self._process.join(timeout=30)
+                if self._process.is_alive():
+                    self._inbox.cancel_join_thread()
+                    self._process.kill()
         if state.errors:
             self.failed = True
             raise TrackingError(state.errors[0])
@@ -278,13 +284,11 @@ def _apply_loop(tracking_uri: str, inbox, outbox, parent_pid: int, retry_seconds
         if isinstance(message, _Stop):
             outbox.put(WriterState(None, dict(store.runs), list(applier.errors), stopped=True,
                                    experiments=dict(store.experiments)))
-            # Leave once the answer is through the pipe, without Python's teardown of
-            # MLflow, SQLAlchemy and torch (~2 s the trainer's close() would wait for).
-            if tick is not None:
-                return  # profiled: the profile is written on the way out
+            # The answer through the pipe, the process leaves the ordinary way; close() does
+            # not wait for its teardown (MLflow, SQLAlchemy, torch: ~2 s), all being written.
             outbox.close()
             outbox.join_thread()
-            os._exit(0)
+            return
         if isinstance(message, _Barrier):
             outbox.put(WriterState(message.token, dict(store.runs), list(applier.errors), dict(store.adopted_tags),
                                    dict(store.latest_steps), applier.outage_seconds,

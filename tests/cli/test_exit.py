@@ -1,6 +1,5 @@
 """How the `pgservice` command leaves (cli/entry.py: run): with main()'s exit status, after every atexit
-handler and non-daemon thread, without Python's module teardown; `pgservice` alone prints
-its help."""
+handler and non-daemon thread (Python's ordinary exit); `pgservice` alone prints its help."""
 
 from __future__ import annotations
 

@@ -249,71 +249,47 @@ def test_trials_keep_tune_s_json_and_csv_results_and_no_tensorboard_files(random
 
 
 LOCAL_RAY_SCRIPT = """
-import json, os, sys, tempfile, time
+import json, os, tempfile, time
 import ray
 from ray import tune
-from pgservice.orchestration.ray_cluster import WORKER_PRELOAD, init_ray, shutdown_ray, trials_in_prestarted_workers
+from pgservice.orchestration.ray_cluster import init_ray, shutdown_ray
 
-os.environ["AWS_SESSION_TOKEN"] = "pgservice-probe"  # one Tune passes on to its trials
 init_ray(None)
 
 def trial(config):
-    found = [m in sys.modules for m in WORKER_PRELOAD]  # before the trial imports anything
     time.sleep(3)  # the two trials at once, each in an actor of its own
-    tune.report({"pid": os.getpid(), "found": found, "pl": os.environ.get("PL_DISABLE_FORK"),
-                 "aws": os.environ.get("AWS_SESSION_TOKEN")})
+    tune.report({"pid": os.getpid(), "node": ray.get_runtime_context().get_node_id()})
 
-with trials_in_prestarted_workers() as applied:
-    grid = tune.Tuner(tune.with_resources(trial, {"cpu": 1}), param_space={"i": tune.grid_search([0, 1])},
-                      tune_config=tune.TuneConfig(reuse_actors=True),
-                      run_config=tune.RunConfig(storage_path=tempfile.mkdtemp(), verbose=0)).fit()
+grid = tune.Tuner(tune.with_resources(trial, {"cpu": 1}), param_space={"i": tune.grid_search([0, 1])},
+                  tune_config=tune.TuneConfig(reuse_actors=True),
+                  run_config=tune.RunConfig(storage_path=tempfile.mkdtemp(), verbose=0)).fit()
 results = [r.metrics for r in grid]
-node = ray._private.worker._global_node
-pids = [info.process.pid for infos in node.all_processes.values() for info in infos]
-kinds = sorted(node.all_processes)
-with open(os.path.join(node.get_logs_dir_path(), "dashboard_agent.log")) as log:
-    agent_errors = log.read().count("Get dashboard http address failed")
-with open(os.path.join(node.get_logs_dir_path(), "raylet.out")) as log:
-    started = [int(line.split(" pid ")[1].split()[0]) for line in log if "Started worker process" in line]
+nodes = ray.nodes()
 shutdown_ray()
-alive = []
-for pid in pids:
-    try:
-        os.kill(pid, 0)
-        alive.append(pid)
-    except ProcessLookupError:
-        pass
-print(json.dumps({"applied": applied, "found": [r["found"] for r in results], "pids": len(pids), "alive": alive,
-                  "initialized": ray.is_initialized(), "workers_started": started, "kinds": kinds,
-                  "agent_errors": agent_errors, "cpus": os.cpu_count(),
-                  "trial_pids": sorted({r["pid"] for r in results}), "pl": [r["pl"] for r in results],
-                  "aws": [r["aws"] for r in results]}))
+print(json.dumps({"trial_pids": sorted({r["pid"] for r in results}), "cpus": os.cpu_count(),
+                  "nodes": [(n["NodeManagerAddress"], n["Resources"].get("CPU")) for n in nodes],
+                  "initialized": ray.is_initialized()}))
 """
 
 
-def test_a_local_ray_s_trials_run_in_its_first_workers_which_import_what_a_trial_needs_and_shutdown_leaves_nothing(
-        tmp_path):
-    env = {k: v for k, v in os.environ.items() if k != "PL_DISABLE_FORK"}
+def test_a_local_ray_is_one_loopback_node_of_the_machine_s_cpus_and_shutdown_leaves_no_ray_process(tmp_path):
+    """init_ray(None): a Ray of the command's own on 127.0.0.1 with every CPU, trials in
+    actors of their own; shutdown_ray() stops it: no process of that Ray's session is left."""
+    import shutil
+    import tempfile
+
+    ray_tmp = tempfile.mkdtemp(prefix="pgs-ray-", dir="/tmp")  # short: Ray's socket paths are under it
     proc = subprocess.run([sys.executable, "-c", LOCAL_RAY_SCRIPT], cwd=tmp_path, capture_output=True, text=True,
-                          timeout=300, env={**env, "RAY_USAGE_STATS_ENABLED": "0"})
+                          timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_TMPDIR": ray_tmp})
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    from pgservice.orchestration.ray_cluster import WORKER_PRELOAD
-
-    assert result["found"] == [[True] * len(WORKER_PRELOAD)] * 2  # torch, gymnasium, the trainer, the trial
-    # The trials ran in the workers Ray started as the driver connected (one per CPU), and no
-    # other worker was started (Tune's own runtime env would have had more started for them,
-    # the first ones importing torch for nothing); they still have what Tune passes its trials.
-    assert result["applied"] is True
-    assert len(result["workers_started"]) == result["cpus"]
-    assert set(result["trial_pids"]) <= set(result["workers_started"])
+    assert result["nodes"] == [["127.0.0.1", float(result["cpus"])]]
     assert len(result["trial_pids"]) == min(2, result["cpus"])
-    assert result["pl"] == ["1", "1"] and result["aws"] == ["pgservice-probe"] * 2
-    # Its daemons: the GCS and the raylet, not the autoscaler monitor, the log monitor or the
-    # dashboard's API server (nothing of a command's own single node uses them).
-    assert {"gcs_server", "raylet"} <= set(result["kinds"])
-    assert not {"monitor", "log_monitor", "dashboard"} & set(result["kinds"])
-    # The dashboard agent found the address the API server would have published: without it,
-    # it logs a traceback a second for as long as Ray runs (here, the trials' 3 s and more).
-    assert result["agent_errors"] == 0
-    assert result["pids"] >= 2 and result["alive"] == [] and result["initialized"] is False
+    assert result["initialized"] is False
+    # every process of the session (its GCS, raylet, workers, agents) gone: none has the
+    # session's directory, under RAY_TMPDIR, in its command line
+    time.sleep(2)
+    left = subprocess.run(["pgrep", "-f", ray_tmp], capture_output=True, text=True).stdout.split()
+    assert left == [], subprocess.run(["ps", "-o", "pid,args", "-p", ",".join(left)], capture_output=True,
+                                      text=True).stdout
+    shutil.rmtree(ray_tmp, ignore_errors=True)

@@ -14,8 +14,6 @@ import requests
 import tomllib
 import yaml
 
-from pgservice.orchestration.ray_cluster import WORKER_PRELOAD
-
 REPO = Path(__file__).resolve().parents[2]
 COMPOSE_TEXT = (REPO / "docker" / "compose.yaml").read_text()
 COMPOSE = yaml.safe_load(COMPOSE_TEXT)
@@ -84,8 +82,6 @@ def test_ray_nodes_share_tune_storage_and_use_token_auth_and_mlflow_credentials(
         assert env["MLFLOW_TRACKING_URI"] == "http://mlflow:5000"
         assert env["MLFLOW_TRACKING_USERNAME"] == "${MLFLOW_ADMIN_USERNAME:-admin}"
         assert env["MLFLOW_TRACKING_PASSWORD"].startswith("${MLFLOW_ADMIN_PASSWORD:?")
-        # the cluster's workers import what a trial needs as they start, as a local Ray's do
-        assert env["RAY_preload_python_modules"] == ",".join(WORKER_PRELOAD)
     assert worker["depends_on"]["ray-head"]["condition"] == "service_healthy"
     assert "--scale ray-worker=" in README
 
