@@ -31,7 +31,8 @@ def _client(cwd):
 
 def test_user_env_trains_through_train(tmp_path):
     proc = run_cli(["train", "--env", CORRIDOR, "--repetitions", "2", "--budget", "300", "--validation-episodes", "50",
-                    "--criterion-window", "20", "--sigma", "0.1", "--lr-actor", "0.01", "--update-every", "5", "--output", "out.json", "--no-progress"],
+                    "--criterion-window", "20", "--sigma", "0.1", "--lr-actor", "0.01", "--update-every", "5",
+                    "--output", "out.json", "--no-progress"],
                    tmp_path, env=WITH_TESTS)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads((tmp_path / "out.json").read_text())

@@ -81,7 +81,8 @@ def test_mlflow_run_tree(trained):
         assert "train_return" not in run.data.metrics and means
         assert max(m.step for m in means) == rep["train_episodes"]
         vals = client.get_metric_history(run.info.run_id, "validation_mean")
-        assert [round(m.value, 4) for m in sorted(vals, key=lambda m: m.step)] == [round(v, 4) for v in rep["validations"]]
+        got = [round(m.value, 4) for m in sorted(vals, key=lambda m: m.step)]
+        assert got == [round(v, 4) for v in rep["validations"]]
         artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "validation")}
         for k in range(1, len(rep["validations"]) + 1):
             assert f"validation/attempt_{k}.json" in artifacts
@@ -179,7 +180,10 @@ def test_same_command_same_numbers(trained, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-2000:]
     again = json.loads((tmp_path / "again.json").read_text())
-    strip = lambda o: [{k: v for k, v in r.items() if k not in ("mlflow_run_id", "wall_seconds")} for r in o["repetitions"]]  # noqa: E731
+
+    def strip(o):
+        return [{k: v for k, v in r.items() if k not in ("mlflow_run_id", "wall_seconds")} for r in o["repetitions"]]
+
     assert strip(again) == strip(out)
 
 

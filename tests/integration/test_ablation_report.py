@@ -62,7 +62,8 @@ def test_every_ablation_number_recomputed_from_mlflow(ablation):
         ce = got["criterion_episodes"]
         assert sorted(ce["values"]) == sorted(crit)
         if crit:
-            assert (ce["mean"], ce["median"], ce["max"]) == (pytest.approx(np.mean(crit)), pytest.approx(np.median(crit)), max(crit))
+            assert (ce["mean"], ce["median"], ce["max"]) == (pytest.approx(np.mean(crit)),
+                                                             pytest.approx(np.median(crit)), max(crit))
         attempts = [r.data.metrics["validation_attempts"] for r in reps]
         assert got["validation_attempts_mean"] == pytest.approx(np.mean(attempts))
         assert got["wall_seconds"] == pytest.approx(trial.data.metrics["wall_seconds"])

@@ -237,7 +237,8 @@ def test_login_is_required(stack):
 def test_sweep_runs_on_several_nodes_tracked_behind_the_login(stack):
     nodes = stack.ray_nodes()
     assert len(nodes) == 3, nodes
-    proc = stack.run("tune", *SWEEP, "--budget", "200", "--num-samples", "4", "--name", "sweep1", "--experiment", "compose-sweep",
+    proc = stack.run("tune", *SWEEP, "--budget", "200", "--num-samples", "4", "--name", "sweep1",
+                     "--experiment", "compose-sweep",
                      "--output", "reports/sweep1.json")
     assert proc.returncode == 0, said(proc)
     out_file = stack.reports / "sweep1.json"
@@ -283,18 +284,21 @@ def test_every_node_has_the_envs_physics_mujoco_and_box2d(stack):
     the Ray workers, and a LunarLander (Box2D) run in the CLI container."""
     proc = stack.run("tune", "--env", "InvertedPendulum-v5", "--algo", "actor-critic", "--num-samples", "2",
                      "--repetitions", "1", "--budget", "100", "--validation-episodes", "20", "--no-progress",
-                     "--no-log-models", "--name", "envs1", "--experiment", "compose-envs", "--output", "reports/envs1.json")
+                     "--no-log-models", "--name", "envs1", "--experiment", "compose-envs",
+                     "--output", "reports/envs1.json")
     assert proc.returncode == 0, said(proc)
     out = json.loads((stack.reports / "envs1.json").read_text())
     assert len(out["trials"]) == 2 and all(t["status"] == "TERMINATED" for t in out["trials"]), out["trials"]
     trials = [r for r in runs_of(stack, "compose-envs") if r.data.tags.get("pgservice.kind") == "trial"]
     assert {t.data.params["env"] for t in trials} == {"InvertedPendulum-v5"}
     assert {t.data.tags["pgservice.node_id"] for t in trials} <= set(stack.ray_nodes())
-    proc = stack.run("train", "--env", "LunarLander-v3", "--algo", "actor-critic", "--repetitions", "1", "--budget", "100",
+    proc = stack.run("train", "--env", "LunarLander-v3", "--algo", "actor-critic", "--repetitions", "1",
+                     "--budget", "100",
                      "--no-progress", "--no-log-models", "--experiment", "compose-envs-train")
     assert proc.returncode == 0, said(proc)
     runs = runs_of(stack, "compose-envs-train")  # the set's run and its repetition's
-    assert len(runs) == 2 and all(r.data.params["env"] == "LunarLander-v3" and r.info.status == "FINISHED" for r in runs)
+    assert len(runs) == 2
+    assert all(r.data.params["env"] == "LunarLander-v3" and r.info.status == "FINISHED" for r in runs)
 
 
 @pytest.mark.timeout(900)

@@ -84,7 +84,8 @@ def test_the_rates_are_the_rules_choice_over_the_lr_study(fidelity):
         mean = float(np.mean(c["criterion"])) if c["criterion"] else None
         assert cells[name]["criterion_episodes"]["mean"] == (None if mean is None else pytest.approx(mean)), name
         if name.startswith("ac-full."):
-            full.append({"lr_actor": float(name.split("lra")[1].split(".lrc")[0]), "lr_critic": float(name.split("lrc")[1]),
+            full.append({"lr_actor": float(name.split("lra")[1].split(".lrc")[0]),
+                         "lr_critic": float(name.split("lrc")[1]),
                          "validated": c["validated"], "repetitions": c["repetitions"], "episodes_mean": mean})
     assert len(full) == 8
     best = rule_choice(full)

@@ -81,7 +81,8 @@ def test_mlflow_hierarchy_sweep_trial_repetition(random_sweep):
     (sweep,) = kinds["sweep"]
     assert sweep.info.run_id == out["mlflow_sweep_run_id"] and sweep.info.status == "FINISHED"
     assert sweep.data.params["search"] == "random" and sweep.data.params["seed"] == "5"
-    assert json.loads(sweep.data.params["space"]) == {"sigma": {"grid": [0.03, 0.15]}, "update_every": {"grid": [10, 20]}}
+    assert json.loads(sweep.data.params["space"]) == {"sigma": {"grid": [0.03, 0.15]},
+                                                      "update_every": {"grid": [10, 20]}}
     assert len(sweep.data.tags["git_sha"]) >= 7 and "tune" in sweep.data.tags["pgservice.command"]
     trials = kinds["trial"]
     assert len(trials) == 3
@@ -120,7 +121,8 @@ def test_sweep_csv_artifact_and_registered_model(random_sweep, tmp_path):
     assert versions[0].tags["repetition_run_id"] in best_reps
     # The version says where it came from, and is the alias `best`.
     best = out["trials"][0]
-    assert versions[0].tags["trial_id"] == best["trial_id"] and versions[0].tags["trial_run_id"] == best["mlflow_run_id"]
+    assert versions[0].tags["trial_id"] == best["trial_id"]
+    assert versions[0].tags["trial_run_id"] == best["mlflow_run_id"]
     assert versions[0].tags["sweep_run_id"] == out["mlflow_sweep_run_id"]
     assert json.loads(versions[0].tags["set"]) == best["params"]
     assert best["trial_id"] in versions[0].description

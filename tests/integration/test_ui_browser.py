@@ -278,7 +278,8 @@ def test_the_experiments_models_and_the_registered_version(page, ui, store):
     page.goto(f"{ui}/#/models/{name}{ML}")
     page.get_by_text("Version 1", exact=True).first.wait_for()
     for alias in ("best", "confirmed"):
-        assert page.get_by_text(alias, exact=True).first.is_visible() or page.get_by_text(f"@ {alias}").first.is_visible()
+        assert (page.get_by_text(alias, exact=True).first.is_visible()
+                or page.get_by_text(f"@ {alias}").first.is_visible())
     assert page.get_by_text(sweep.info.run_id).first.is_visible()  # the version's sweep_run_id tag
 
 

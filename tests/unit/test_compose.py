@@ -129,7 +129,8 @@ def test_dockerfile_builds_one_image_on_a_base_argument_with_cpu_torch_and_the_p
     assert "COPY pgservice ./pgservice" in DOCKERFILE
     # Ray with its dashboard; MLflow's login; the dependencies cached apart from the code
     assert 'python requirements.py "$PGSERVICE_EXTRAS"' in DOCKERFILE and '"mlflow[auth]"' in DOCKERFILE
-    assert DOCKERFILE.index("COPY pyproject.toml docker/requirements.py ./") < DOCKERFILE.index("COPY pgservice ./pgservice")
+    first = DOCKERFILE.index("COPY pyproject.toml docker/requirements.py ./")
+    assert first < DOCKERFILE.index("COPY pgservice ./pgservice")
     assert 'pip-install --no-deps ".[cluster${PGSERVICE_EXTRAS:+,$PGSERVICE_EXTRAS}]"' in DOCKERFILE
     # every node gets the envs' physics by default (EnvPool on request)
     assert "ARG PGSERVICE_EXTRAS=box2d,mujoco" in DOCKERFILE
