@@ -279,7 +279,7 @@ class RayCluster:
         import json as _json
 
         script = (
-            "import json, sys, ray; ray.init(address=sys.argv[1], _node_ip_address='127.0.0.1', log_to_driver=False);"
+            "import json, sys, ray; ray.init(address=sys.argv[1], log_to_driver=False);"
             "print(json.dumps([{'id': n['NodeID'], 'alive': n['Alive'], 'cpu': n['Resources'].get('CPU', 0)}"
             " for n in ray.nodes()]))"
         )

@@ -1,4 +1,9 @@
-"""Joining a Ray cluster (`--address`) or starting a local Ray of pgservice's own."""
+"""Joining a Ray cluster (`--address`) or starting a local Ray of pgservice's own.
+
+Ray's own choice of the node's address is kept: joining, the driver takes the address of the
+raylet it finds on this machine (a cluster started with `--node-ip-address=127.0.0.1` too);
+a local Ray takes this machine's address, as `ray start` would.
+"""
 
 from __future__ import annotations
 
@@ -63,17 +68,10 @@ def init_ray(address: str | None) -> None:
 def _init_ray(address: str | None) -> None:
     import ray
 
-    from pgservice.orchestration.ray_internals import local_init_kwargs
-
     if ray.is_initialized():
         return
     kwargs: dict[str, Any] = {"log_to_driver": False, "configure_logging": False}
     if address:
-        host = urlparse(address if "://" in address else f"tcp://{address}").hostname or ""
-        if host.startswith("127.") or host == "localhost":
-            # A cluster on loopback: keep the driver there too (Ray would pick this
-            # machine's other address and not find itself among the nodes).
-            kwargs.update(local_init_kwargs())
         try:
             ray.init(address=address, **kwargs)
         except Exception as err:  # noqa: BLE001 - auth, version and connection failures alike
@@ -81,7 +79,7 @@ def _init_ray(address: str | None) -> None:
     else:
         # address="local": a new Ray of its own, even when a `ray start` cluster runs on this
         # machine (ray.init() without an address would join that one, and refuse num_cpus).
-        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, **local_init_kwargs(), **kwargs)
+        ray.init(address="local", num_cpus=os.cpu_count(), include_dashboard=False, **kwargs)
 
 
 def shutdown_ray() -> None:

@@ -12,10 +12,6 @@ pgservice then runs as with Ray's own behaviour, and says so once.
   again, the old trials' runs beside the new ones). Its only public switch,
   FailureConfig(fail_fast=True), also ends the whole sweep at a trial's first error. A
   logging filter on Tune's record of it raises instead, inside Tune's handler.
-- `local_init_kwargs`: `ray.init`'s `_node_ip_address` for a Ray on this machine's loopback
-  (a local Ray of pgservice's own, or a cluster started on 127.0.0.1): Ray otherwise picks
-  this machine's other address and, for a loopback cluster, does not find itself among the
-  nodes. `ray start` has it as `--node-ip-address`; ray.init only as this keyword.
 """
 
 from __future__ import annotations
@@ -26,7 +22,7 @@ import inspect
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any, NamedTuple
+from typing import NamedTuple
 
 from pgservice.errors import one_line
 
@@ -118,18 +114,3 @@ def restore_guard() -> Iterator[Use]:
         yield use
     finally:
         logger.removeFilter(guard)
-
-
-# -- ray.init on loopback ------------------------------------------------------------------
-def loopback_init_use() -> Use:
-    def read_there() -> bool:  # ray.init takes it from **kwargs
-        import ray
-
-        return 'kwargs.pop("_node_ip_address"' in inspect.getsource(inspect.unwrap(ray.init))
-
-    return _check("ray.init's _node_ip_address", read_there)
-
-
-def local_init_kwargs() -> dict[str, Any]:
-    """ray.init's keywords that keep a Ray on this machine's loopback address."""
-    return {"_node_ip_address": "127.0.0.1"} if loopback_init_use().report().applied else {}

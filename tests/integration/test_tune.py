@@ -274,9 +274,9 @@ print(json.dumps({"trial_pids": sorted({r["pid"] for r in results}), "cpus": os.
 """
 
 
-def test_a_local_ray_is_one_loopback_node_of_the_machine_s_cpus_and_shutdown_leaves_no_ray_process(tmp_path):
-    """init_ray(None): a Ray of the command's own on 127.0.0.1 with every CPU, trials in
-    actors of their own; shutdown_ray() stops it: no process of that Ray's session is left."""
+def test_a_local_ray_is_one_node_of_the_machine_s_cpus_and_shutdown_leaves_no_ray_process(tmp_path):
+    """init_ray(None): a Ray of the command's own, one node with every CPU, trials in actors
+    of their own; shutdown_ray() stops it: no process of that Ray's session is left."""
     import shutil
     import tempfile
 
@@ -285,7 +285,7 @@ def test_a_local_ray_is_one_loopback_node_of_the_machine_s_cpus_and_shutdown_lea
                           timeout=300, env={**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_TMPDIR": ray_tmp})
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert result["nodes"] == [["127.0.0.1", float(result["cpus"])]]
+    assert [cpus for _, cpus in result["nodes"]] == [float(result["cpus"])]
     assert len(result["trial_pids"]) == min(2, result["cpus"])
     assert result["initialized"] is False
     # every process of the session (its GCS, raylet, workers, agents) gone: none has the

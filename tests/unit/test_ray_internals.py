@@ -13,7 +13,7 @@ from pgservice.orchestration.ray_internals import RESTORE_FAILED, TUNE_CONTROLLE
 
 def test_every_use_applies_to_the_installed_ray():
     assert ray_internals.RAY_VERSION_TESTED, f"Ray {ray_internals.RAY_VERSION} is outside {ray_internals.RAY_TESTED}"
-    for use in (ray_internals.restore_guard_use(), ray_internals.loopback_init_use()):
+    for use in (ray_internals.restore_guard_use(),):
         assert use.applied, use
 
 
@@ -32,13 +32,8 @@ def test_the_restore_guard_raises_on_tunes_record_only():
 
 def test_a_ray_outside_the_tested_range_gets_no_internals(monkeypatch, caplog):
     monkeypatch.setattr(ray_internals, "RAY_VERSION_TESTED", False)
-    assert ray_internals.local_init_kwargs() == {}
     with caplog.at_level(logging.WARNING, logger="pgservice.ray_internals"):
         with ray_internals.restore_guard() as use:
             assert not use.applied and "tested on Ray 2.61 up to 2.62" in use.why
             logging.getLogger(TUNE_CONTROLLER).error(RESTORE_FAILED)  # not raised: not applied
     assert "the failed-restore guard not applied" in caplog.text
-
-
-def test_loopback_keywords():
-    assert ray_internals.local_init_kwargs() == {"_node_ip_address": "127.0.0.1"}
