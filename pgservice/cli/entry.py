@@ -63,7 +63,14 @@ def main() -> None:
 def run() -> None:
     """The `pgservice` command: main(), then Ray left (ray_cluster.shutdown_ray: a joined
     cluster is only disconnected from, a local Ray of the command's own stopped) before the
-    interpreter's ordinary exit. main() itself stays callable in-process (tests call it)."""
+    interpreter's ordinary exit. main() itself stays callable in-process (tests call it).
+
+    Last, the objects alive are frozen (gc.freeze): the exit's own garbage collections, over
+    everything a sweep's driver imported (Ray, Tune, MLflow, pandas, torch), skip them (~0.5 s
+    of `train`'s exit here). The exit is otherwise Python's: threads joined, atexit handlers
+    run, modules torn down; every file pgservice writes is closed before main() returns."""
+    import gc
+
     try:
         main()
     finally:
@@ -71,3 +78,4 @@ def run() -> None:
             from pgservice.orchestration.ray_cluster import shutdown_ray
 
             shutdown_ray()
+        gc.freeze()
