@@ -152,6 +152,14 @@ def test_no_import_circles():
     assert not circles, "import circles:\n" + "\n".join(" <-> ".join(c) for c in circles)
 
 
+MAX_LINES = 300  # issue 31: a module a maintainer can read whole; no exception today
+
+
+def test_no_module_over_300_lines():
+    long = {str(p.relative_to(PACKAGE)): n for p in MODULES if (n := len(p.read_text().splitlines())) > MAX_LINES}
+    assert not long, f"modules over {MAX_LINES} lines: {long}"
+
+
 def _plant(tmp_path: Path, files: dict[str, str]) -> Path:
     """A package named pgservice in tmp_path with these modules (relative paths -> source)."""
     root = tmp_path / "pgservice"
