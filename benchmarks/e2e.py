@@ -7,9 +7,12 @@ a local Ray), `--runs` times on each side, alternating which side goes first; th
 from a git worktree of `--base` (made under /tmp if missing) with this checkout's venv. Cases:
 
 - `reinforce`: `pgservice tune --algo reinforce` (the README's main job, 10 sets x 5 reps);
-- `actor-critic`: `pgservice tune --algo actor-critic`, here through
-  `--space tune_configs/actor_critic_spec.yaml` (the base's default space: the same rates);
-- `ablation`: `pgservice reproduce-ablation`, here through `--config tune_configs/ablation_spec.yaml`;
+- `actor-critic`: `pgservice tune --algo actor-critic`, on both sides' default space when the
+  base's `tune_configs/actor_critic.yaml` is this checkout's; otherwise (a base from before
+  the fidelity study's rates, 663c5b1) here through `--space tune_configs/actor_critic_spec.yaml`
+  (the base's default space: the same rates);
+- `ablation`: `pgservice reproduce-ablation`, the same rule with `tune_configs/ablation.yaml`
+  and `--config tune_configs/ablation_spec.yaml`;
 - `train`: `pgservice train --algo reinforce --repetitions 20 --budget 2000`, models logged.
 
 Per case: both sides' walls, the median of each and their ratio (new / base), and whether the
@@ -114,12 +117,21 @@ def run(tree: Path, args: list[str], cwd: Path) -> float:
     return wall
 
 
-def case(name: str, side: str, tree: Path) -> dict:
+def same_default(base_tree: Path | None, name: str) -> bool:
+    """Whether the base's default tune_configs/<name> is this checkout's, byte for byte: then
+    both sides run their default (no --space / --config). Otherwise (a base from before the
+    fidelity study's rates, 663c5b1) the new side runs the *_spec.yaml file, the base's rates."""
+    theirs = base_tree / "tune_configs" / name if base_tree is not None else None
+    mine = REPO / "tune_configs" / name
+    return theirs is not None and theirs.is_file() and theirs.read_bytes() == mine.read_bytes()
+
+
+def case(name: str, side: str, tree: Path, tree_base: Path | None = None) -> dict:
     cwd = Path(tempfile.mkdtemp(prefix=f"pgservice-e2e-{name}-{side}-"))
     new = side == "new"
     if name in ("reinforce", "actor-critic"):
         args = ["tune", "--algo", name, "--name", "bench", "--no-progress", "--output", "out.json", "--seed", "0"]
-        if name == "actor-critic" and new:
+        if name == "actor-critic" and new and not same_default(tree_base, "actor_critic.yaml"):
             args += ["--space", str(REPO / "tune_configs" / "actor_critic_spec.yaml")]
         wall = run(tree, args, cwd)
         out = json.loads((cwd / "out.json").read_text())
@@ -133,7 +145,7 @@ def case(name: str, side: str, tree: Path) -> dict:
                 "scratch": str(cwd)}
     if name == "ablation":
         args = ["reproduce-ablation", "--name", "bench", "--no-progress", "--output-dir", str(cwd / "report")]
-        if new:
+        if new and not same_default(tree_base, "ablation.yaml"):
             args += ["--config", str(REPO / "tune_configs" / "ablation_spec.yaml")]
         wall = run(tree, args, cwd)
         out = json.loads((cwd / "report" / "ablation.json").read_text())
@@ -171,7 +183,7 @@ def main() -> None:
         rows = []
         for k in range(args.runs):
             order = ("base", "new") if k % 2 == 0 else ("new", "base")
-            got = {side: case(name, side, trees[side]) for side in order}
+            got = {side: case(name, side, trees[side], trees["base"]) for side in order}
             added: set[str] = set()
             known: set[str] = set()
             same_results = same(got["base"]["result"], got["new"]["result"], one_sided=added, known=known)
