@@ -9,6 +9,8 @@ import time
 
 import numpy as np
 
+from pgservice.tracking.torch_internals import export_once
+
 # torch.export is not thread-safe ("Refusing to stomp on existing FakeTensor reducer" when two
 # threads export at once): a model's local save holds this; its requests do not.
 _SAVING = threading.Lock()
@@ -95,7 +97,7 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
     try:
         with tempfile.TemporaryDirectory() as tmp:
             path = os.path.join(tmp, "model")
-            with _SAVING:
+            with _SAVING, export_once():
                 mlflow.pytorch.save_model(
                     module,
                     path,
@@ -118,11 +120,10 @@ def log_torch_model(tracking_uri: str, run_id: str, name: str, tensors, softmax:
 
 def warm_up(models: bool = True, architectures: list | None = None) -> None:
     """Import matplotlib's figure path and, with models, save an MLP the way log_torch_model
-    does into a scratch directory (the first of the architectures given, (layer sizes,
-    softmax), the models the process will log; else a small one): the first real model or
-    figure of this process then costs about what the later ones do (a process's first
-    torch.export loads and compiles what every later one reuses). Any failure is left to the
-    real call."""
+    does into a scratch directory, one of each architecture given ((layer sizes, softmax),
+    the models the process will log; else a small one): the first real model or figure of
+    this process then costs what the later ones do (torch.export traces an architecture once
+    per process: torch_internals.export_once). Any failure is left to the real call."""
     import shutil
     import tempfile
 
@@ -140,11 +141,11 @@ def warm_up(models: bool = True, architectures: list | None = None) -> None:
 
         scratch = tempfile.mkdtemp(prefix="pgservice-warm-")
         try:
-            for i, (sizes, softmax) in enumerate((architectures or [((2, 3, 2), True)])[:1]):
+            for i, (sizes, softmax) in enumerate(architectures or [((2, 3, 2), True)]):
                 tensors = []
                 for fan_in, fan_out in zip(sizes[:-1], sizes[1:]):
                     tensors += [torch.zeros(fan_in, fan_out), torch.zeros(1, fan_out)]
-                with _SAVING:  # the example as log_torch_model's: 8 rows
+                with _SAVING, export_once():  # the example as log_torch_model's: 8 rows
                     mlflow.pytorch.save_model(export_mlp(tensors, softmax), f"{scratch}/model{i}",
                                               input_example=np.zeros((8, sizes[0]), dtype=np.float32),
                                               pip_requirements=[f"torch=={torch.__version__.split('+')[0]}"],

@@ -1,6 +1,7 @@
-"""Logged models: each holds its own weights, several of one architecture in one process and
-after the writer's warm-up (tracking/artifacts.py), and the writer's ask()/answered() give
-run ids without waiting (tracking/writer.py)."""
+"""Logged models: each holds its own weights when torch.export traces an architecture once
+per process (tracking/torch_internals.py) and after the writer's warm-up
+(tracking/artifacts.py), and the writer's ask()/answered() give run ids without waiting
+(tracking/writer.py)."""
 
 from __future__ import annotations
 
@@ -10,6 +11,8 @@ import mlflow  # a core dependency (pyproject.toml): never skipped
 import numpy as np
 import pytest
 import torch
+
+from pgservice.tracking import torch_internals
 
 
 @pytest.fixture()
@@ -35,6 +38,7 @@ def test_every_logged_model_replays_its_own_weights(store):
 
     uri, experiment_id = store
     client = mlflow.MlflowClient(uri)
+    torch_internals._PROGRAMS.clear()
     cases = [(0, (4, 64, 2), True), (1, (4, 64, 2), True), (2, (4, 64, 1), False), (3, (4, 64, 2), True),
              (4, (4, 32, 32, 3), True), (5, (4, 64, 1), False), (6, (4, 64, 2), False), (7, (4, 64, 2), False)]
     logged = []
@@ -42,6 +46,8 @@ def test_every_logged_model_replays_its_own_weights(store):
         run_id = client.create_run(experiment_id).info.run_id
         tensors = _mlp(seed, sizes)
         logged.append((artifacts.log_torch_model(uri, run_id, "actor", tensors, softmax)[0], tensors, softmax))
+    # one trace per architecture: 4-64-2 with and without softmax, 4-64-1, 4-32-32-3 softmax
+    assert len(torch_internals._PROGRAMS) == 4
     rng = np.random.default_rng(0)
     mlflow.set_tracking_uri(uri)
     for model_uri, tensors, softmax in logged:
@@ -101,14 +107,18 @@ def test_models_logged_from_several_threads_at_once_all_log(store):
     assert all(str(client.get_logged_model(u.removeprefix("models:/")).status) == "READY" for u in uris)
 
 
-def test_after_the_warm_up_each_model_holds_its_own_weights(store):
+def test_the_warm_up_traces_the_architectures_to_come(store, monkeypatch):
     """WarmUp names the models' architectures (Trainer.architectures): the first real model
-    of each holds its own weights, not the warm-up's zeros."""
+    of each is not traced again, and holds its own weights, not the warm-up's zeros."""
     from pgservice.engine.policy import export_mlp
     from pgservice.tracking import artifacts
 
     uri, experiment_id = store
+    torch_internals._PROGRAMS.clear()
     artifacts.warm_up(True, [((4, 64, 2), True), ((4, 64, 1), False)])
+    assert len(torch_internals._PROGRAMS) == 2
+    real, traced = torch.export.export, []
+    monkeypatch.setattr(torch.export, "export", lambda *a, **k: traced.append(1) or real(*a, **k))
     client = mlflow.MlflowClient(uri)
     mlflow.set_tracking_uri(uri)
     x = torch.as_tensor(np.random.default_rng(1).normal(size=(6, 4)).astype(np.float32))
@@ -119,6 +129,7 @@ def test_after_the_warm_up_each_model_holds_its_own_weights(store):
         with torch.no_grad():
             np.testing.assert_allclose(mlflow.pytorch.load_model(model_uri)(x).numpy(),
                                        export_mlp(tensors, softmax)(x).numpy(), rtol=1e-6, atol=1e-6)
+    assert traced == []
 
 
 def test_writer_answers_an_ask_without_being_waited_for(store):
