@@ -22,9 +22,9 @@ import inspect
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import NamedTuple
 
 from pgservice.errors import one_line
+from pgservice.internals import Use, minor_version
 
 log = logging.getLogger("pgservice.ray_internals")
 
@@ -32,34 +32,11 @@ RAY_TESTED = ((2, 61), (2, 62))  # [from, to): the Ray versions these uses were 
 
 
 RAY_VERSION = importlib.metadata.version("ray")  # read without importing Ray (commands check input first)
+RAY_VERSION_TESTED = RAY_TESTED[0] <= minor_version("ray") < RAY_TESTED[1]
 
 
-def _version() -> tuple[int, int]:
-    parts = RAY_VERSION.split(".")
-    try:
-        return int(parts[0]), int(parts[1])
-    except (IndexError, ValueError):
-        return (0, 0)
-
-
-RAY_VERSION_TESTED = RAY_TESTED[0] <= _version() < RAY_TESTED[1]
-
-
-class Use(NamedTuple):
-    """Whether one use of Ray's internals applies to the installed Ray, and why not."""
-
-    name: str
-    applied: bool
-    why: str = ""
-
-    def report(self) -> Use:
-        """Log it (once a command is enough: debug when applied, a warning when not)."""
-        if self.applied:
-            log.debug("ray internals: %s applied (Ray %s)", self.name, RAY_VERSION)
-        else:
-            log.warning("pgservice: %s not applied on Ray %s (%s); Ray's own behaviour instead",
-                        self.name, RAY_VERSION, self.why)
-        return self
+def _report(use: Use) -> Use:
+    return use.report(log, f"Ray {RAY_VERSION}", "Ray's own behaviour instead")
 
 
 def _check(name: str, condition) -> Use:
@@ -103,7 +80,7 @@ class _RaiseOnFailedRestore(logging.Filter):
 @contextmanager
 def restore_guard() -> Iterator[Use]:
     """Around Tuner.fit(): a restore Tune fails (only a resume restores) raises RestoreFailed."""
-    use = restore_guard_use().report()
+    use = _report(restore_guard_use())
     if not use.applied:
         yield use
         return

@@ -23,7 +23,9 @@ import importlib.metadata
 import logging
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import NamedTuple
+
+from pgservice.errors import one_line
+from pgservice.internals import Use, minor_version
 
 log = logging.getLogger("pgservice.torch_internals")
 
@@ -34,24 +36,10 @@ _PROGRAMS: dict[tuple, tuple] = {}
 _REPORTED: set[str] = set()
 
 
-def _version(package: str) -> tuple[int, int]:
-    parts = importlib.metadata.version(package).split("+")[0].split(".")
-    try:
-        return int(parts[0]), int(parts[1])
-    except (IndexError, ValueError):
-        return (0, 0)
-
-
-class Use(NamedTuple):
-    name: str
-    applied: bool
-    why: str = ""
-
-
 def export_once_use() -> Use:
     name = "torch.export traced once per architecture"
     for package, (low, high) in TESTED.items():
-        if not low <= _version(package) < high:
+        if not low <= minor_version(package) < high:
             return Use(name, False, f"tested on {package} {low[0]}.{low[1]} up to {high[0]}.{high[1]}")
     try:
         import inspect
@@ -64,17 +52,15 @@ def export_once_use() -> Use:
         if not callable(getattr(torch.export, "export", None)):
             return Use(name, False, "torch.export.export is gone")
     except Exception as err:  # noqa: BLE001 - a read that fails: not applied
-        return Use(name, False, f"{type(err).__name__}: {err}")
+        return Use(name, False, one_line(err, 120))
     return Use(name, True)
 
 
 def _report(use: Use) -> Use:
     if use.name not in _REPORTED:
         _REPORTED.add(use.name)
-        if use.applied:
-            log.debug("torch internals: %s applied", use.name)
-        else:
-            log.warning("pgservice: %s not applied (%s); every model is traced", use.name, use.why)
+        versions = ", ".join(f"{p} {importlib.metadata.version(p)}" for p in TESTED)
+        use.report(log, versions, "every model is traced")
     return use
 
 

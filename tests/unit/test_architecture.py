@@ -19,11 +19,12 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[2] / "pgservice"
 
 # The ground floor: modules any part may import, which import nothing above them.
-GROUND = {"errors", "safe_yaml"}
+GROUND = {"errors", "safe_yaml", "internals"}
 # What each part of the package may import of pgservice (besides itself and the ground floor).
 ALLOWED = {
     "errors": set(),
     "safe_yaml": set(),
+    "internals": set(),
     "engine": set(),
     "strict_json": set(),
     "tracking": {"engine", "strict_json"},
